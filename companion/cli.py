@@ -1,0 +1,309 @@
+"""companion: land a PX4 quadrotor on a slope (LQT + robust compensator) from a companion computer.
+
+Subcommands:
+  fly       connect to PX4 and land (``--takeover`` from a hover, or take off first)
+  demo      land on the built-in SITL in lockstep through real MAVLink bytes; prints a result table
+  replay    re-run estimator and controller on a recorded MCAP log and compare setpoints
+  report    figures and a Markdown summary from an MCAP log
+  params    check / apply a firmware_params .params file over MAVLink
+  config    print the default configuration (TOML)
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import math
+import signal
+import sys
+from typing import Any
+
+from companion.errors import CompanionError
+
+log = logging.getLogger("companion")
+
+EXIT_OK, EXIT_FAILSAFE, EXIT_USAGE = 0, 1, 2
+
+
+def _add_common_config(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="FILE", help="TOML configuration file")
+    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                   help="override one config value, e.g. --set controller.rc_f_roll=30 (repeatable)")
+    p.add_argument("--slope-roll-deg", type=float, help="slope roll inclination (deg); overrides slope.roll_deg")
+    p.add_argument("--slope-pitch-deg", type=float, help="slope pitch inclination (deg); overrides slope.pitch_deg")
+    p.add_argument("--log", metavar="FILE", help="write an MCAP log of the run to FILE")
+    p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+
+
+def _load_cfg(args: argparse.Namespace, extra: dict[str, Any] | None = None):
+    from companion.config import load_config, parse_override
+    overrides = dict(parse_override(s) for s in args.set)
+    if args.slope_roll_deg is not None:
+        overrides["slope.roll_deg"] = args.slope_roll_deg
+    if args.slope_pitch_deg is not None:
+        overrides["slope.pitch_deg"] = args.slope_pitch_deg
+    overrides.update(extra or {})
+    return load_config(args.config, overrides)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="companion", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    fly = sub.add_parser("fly", help="connect to PX4 and land on the slope",
+                         description="Connect to PX4, take over (or take off), land on the slope with "
+                                     "LQT+RC in OFFBOARD (body rates + thrust), wait for disarm. Exit 0 "
+                                     "after a landing and disarm, 1 with the reason otherwise.")
+    fly.add_argument("--connect", metavar="URL", help="MAVSDK-style URL: serial:///dev/ttyAMA0:921600, "
+                     "udpin://0.0.0.0:14540, udpout://host:port, tcpout://host:port (default from config)")
+    fly.add_argument("--backend", choices=["pymavlink", "mavsdk"], help="link backend (default pymavlink)")
+    fly.add_argument("--takeover", action="store_true",
+                     help="the vehicle is already hovering above the slope: take over from there")
+    fly.add_argument("--no-rc", action="store_true", help="disable the robust compensator (paper comparison)")
+    fly.add_argument("--skip-param-check", action="store_true",
+                     help="do not check the PX4 parameters the controller relies on (not for real flights)")
+    _add_common_config(fly)
+
+    demo = sub.add_parser("demo", help="land on the built-in SITL in lockstep (the README's first command)")
+    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--height", type=float, default=1.0, help="start height above the slope (m)")
+    demo.add_argument("--no-rc", action="store_true", help="disable the robust compensator")
+    demo.add_argument("--compare", action="store_true", help="run with and without RC and compare")
+    demo.add_argument("--mismatch", choices=["none", "paper"], default="none",
+                      help="paper: true mass +20%%, inertia -15%%, thrust coefficient -10%%, 5 mm CoM offset")
+    demo.add_argument("--wind", type=float, default=0.0, help="steady wind speed (m/s)")
+    demo.add_argument("--gust", type=float, default=0.0, help="gust standard deviation (m/s)")
+    demo.add_argument("--latency-ms", type=float, default=10.0, help="companion -> PX4 link latency")
+    demo.add_argument("--json", action="store_true", help="print the figures as one JSON object on the last line")
+    _add_common_config(demo)
+
+    rp = sub.add_parser("replay", help="re-run estimator and controller on a recorded MCAP log")
+    rp.add_argument("log_file", metavar="LOG.mcap")
+    rp.add_argument("--config", metavar="FILE")
+    rp.add_argument("--set", metavar="KEY=VALUE", action="append", default=[])
+    rp.add_argument("--json", action="store_true")
+
+    rep = sub.add_parser("report", help="figures and a Markdown summary from an MCAP log")
+    rep.add_argument("log_file", metavar="LOG.mcap")
+    rep.add_argument("--out", metavar="DIR", required=True)
+
+    pa = sub.add_parser("params", help="check or apply a PX4 .params file over MAVLink")
+    pa.add_argument("action", choices=["check", "apply"])
+    pa.add_argument("files", nargs="+", metavar="FILE")
+    pa.add_argument("--connect", metavar="URL", required=True)
+    pa.add_argument("--backend", choices=["pymavlink", "mavsdk"], default="pymavlink")
+
+    cf = sub.add_parser("config", help="configuration helpers")
+    cf.add_argument("--print-default", action="store_true", help="print the default configuration as TOML")
+    cf.add_argument("--check", metavar="FILE", help="validate a configuration file")
+    return ap
+
+
+# ---------------------------------------------------------------------------- fly
+async def _fly(args: argparse.Namespace) -> int:
+    from companion.clock import MonotonicClock
+    from companion.link.factory import open_link
+    from companion.mission import Mission
+
+    extra: dict[str, Any] = {}
+    if args.connect:
+        extra["link.url"] = args.connect
+    if args.backend:
+        extra["link.backend"] = args.backend
+    cfg = _load_cfg(args, extra)
+    clock = MonotonicClock()
+    rec = _open_recorder(args.log, cfg)
+    link = open_link(cfg.link.url, backend=cfg.link.backend, clock=clock,
+                     sysid=cfg.link.sysid, compid=cfg.link.compid)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    mission = Mission(cfg, link, clock, recorder=rec, rc_enabled=not args.no_rc, stop=stop)
+    main_task = asyncio.current_task()
+    presses = 0
+
+    def on_sigint() -> None:
+        nonlocal presses
+        presses += 1
+        if presses == 1:
+            print("Ctrl-C: handing the vehicle to PX4 and stopping (press again to stop now)", file=sys.stderr)
+            stop.set()
+        elif main_task is not None:
+            main_task.cancel()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, on_sigint)
+        except (NotImplementedError, RuntimeError):
+            pass
+    try:
+        if not args.skip_param_check:
+            mission.preflight_hook = _param_preflight
+        res = await mission.run(takeover=args.takeover)
+    except asyncio.CancelledError:
+        print("stopped now (second Ctrl-C)", file=sys.stderr)
+        return EXIT_FAILSAFE
+    finally:
+        await link.close()
+        rec.close()
+    if res.ok:
+        print(f"landed and disarmed (loop: {res.loop.ticks} ticks, {res.loop.missed} missed)")
+        return EXIT_OK
+    print(f"companion fly: {res.reason}", file=sys.stderr)
+    return EXIT_FAILSAFE
+
+
+async def _param_preflight(mission) -> None:
+    """Refuse to fly when PX4 parameters the controller relies on have unsafe values."""
+    from companion.errors import FailsafeError
+    try:
+        from companion.params_tool import preflight_param_check
+    except ImportError:
+        return
+    expected = mission.core.controller.expected_px4_params() if hasattr(
+        mission.core.controller, "expected_px4_params") else {}
+    problems = await preflight_param_check(mission.link, expected)
+    if problems:
+        raise FailsafeError("unsafe PX4 parameters: " + "; ".join(problems))
+
+
+def _open_recorder(path: str | None, cfg) -> Any:
+    from companion.recording.base import NullRecorder
+    if not path:
+        return NullRecorder()
+    from companion.recording.mcap_recorder import McapRecorder
+    return McapRecorder(path)
+
+
+# --------------------------------------------------------------------------- demo
+def _demo_table(rows: list[tuple[str, dict[str, Any]]]) -> str:
+    keys = [("landed_ok", "landed ok", "{}"),
+            ("touchdown_attitude_error_rad", "touchdown attitude error vs slope (mrad)", "{:.2f}", 1e3),
+            ("touchdown_roll_error_rad", "touchdown roll error (mrad)", "{:.2f}", 1e3),
+            ("height_error_at_tf_m", "height error at tf (mm)", "{:.2f}", 1e3),
+            ("roll_rmse_rad", "roll RMSE over [t0, tf] (mrad)", "{:.2f}", 1e3),
+            ("height_rmse_m", "height RMSE over [t0, tf] (mm)", "{:.2f}", 1e3),
+            ("normal_speed_mps", "normal speed at touchdown (m/s)", "{:.3f}"),
+            ("tangential_speed_mps", "tangential speed at touchdown (m/s)", "{:.3f}"),
+            ("landing_point_error_m", "landing-point error (m)", "{:.3f}"),
+            ("touchdown_time_s", "touchdown time (s, sim)", "{:.3f}"),
+            ("tf_s", "planned tf (s, sim)", "{:.3f}"),
+            ("sim_s", "simulated time (s)", "{:.1f}"),
+            ("wall_s", "wall time (s)", "{:.1f}")]
+    w0 = max(len(k[1]) for k in keys)
+    head = f"{'':<{w0}}  " + "  ".join(f"{name:>12}" for name, _ in rows)
+    lines = [head, "-" * len(head)]
+    for spec in keys:
+        key, label, fmt = spec[0], spec[1], spec[2]
+        scale = spec[3] if len(spec) > 3 else None
+        cells = []
+        for _, m in rows:
+            v = m.get(key)
+            if v is None or (isinstance(v, float) and not math.isfinite(v)):
+                cells.append(f"{'—':>12}")
+            else:
+                cells.append(f"{fmt.format(v * scale if scale else v):>12}")
+        lines.append(f"{label:<{w0}}  " + "  ".join(cells))
+    return "\n".join(lines)
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from companion.demo import DemoOptions, run_lockstep
+
+    cfg = _load_cfg(args)
+    variants = [("RC on", True), ("RC off", False)] if args.compare else [
+        ("RC off" if args.no_rc else "RC on", not args.no_rc)]
+    rows = []
+    all_ok = True
+    for i, (name, rc) in enumerate(variants):
+        opts = DemoOptions(slope_roll_deg=cfg.slope.roll_deg, slope_pitch_deg=cfg.slope.pitch_deg,
+                           height_m=args.height, seed=args.seed, rc=rc, mismatch=args.mismatch,
+                           wind_m_s=args.wind, gust_m_s=args.gust, latency_ms=args.latency_ms)
+        log_path = args.log
+        if log_path and len(variants) > 1 and i > 0:
+            log_path = log_path.replace(".mcap", "") + "_norc.mcap"
+        rec = _open_recorder(log_path, cfg)
+        try:
+            res = asyncio.run(run_lockstep(cfg, opts, recorder=rec))
+        finally:
+            rec.close()
+        rows.append((name, res.metrics))
+        all_ok &= bool(res.metrics["landed_ok"])
+        if not res.mission.ok:
+            print(f"{name}: mission aborted: {res.mission.reason}", file=sys.stderr)
+    print(f"slope-lander demo: {cfg.slope.roll_deg:g}° roll / {cfg.slope.pitch_deg:g}° pitch slope, "
+          f"from {args.height:g} m, seed {args.seed}, mismatch {args.mismatch}, wind {args.wind:g} m/s")
+    print(_demo_table(rows))
+    if args.log:
+        print(f"log: {args.log}")
+    if args.json:
+        out = dict(rows[0][1])
+        if len(rows) > 1:
+            out["no_rc"] = rows[1][1]
+        print(json.dumps(_json_safe(out)))
+    return EXIT_OK if all_ok else EXIT_FAILSAFE
+
+
+def _json_safe(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {k: _json_safe(x) for k, x in v.items()}
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+# ------------------------------------------------------------------------- params
+async def _params(args: argparse.Namespace) -> int:
+    from companion.clock import MonotonicClock
+    from companion.link.factory import open_link
+    from companion.params_tool import apply_params, check_params, format_diff_table
+    from companion.px4params import load_params_files
+
+    entries = list(load_params_files(args.files).values())
+    link = open_link(args.connect, backend=args.backend, clock=MonotonicClock())
+    try:
+        await link.start(timeout_s=20.0)
+        diffs = await (check_params(link, entries) if args.action == "check" else apply_params(link, entries))
+    finally:
+        await link.close()
+    print(format_diff_table(diffs))
+    return EXIT_OK if all(d.ok for d in diffs) else EXIT_FAILSAFE
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=getattr(args, "log_level", "WARNING"),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        if args.cmd == "fly":
+            return asyncio.run(_fly(args))
+        if args.cmd == "demo":
+            return _demo(args)
+        if args.cmd == "replay":
+            from companion.recording.replay import main_replay
+            return main_replay(sys.argv[2:] if argv is None else argv[1:])
+        if args.cmd == "report":
+            from companion.recording.replay import main_report
+            return main_report(sys.argv[2:] if argv is None else argv[1:])
+        if args.cmd == "params":
+            return asyncio.run(_params(args))
+        if args.cmd == "config":
+            from companion.config import AppConfig, load_config, to_toml
+            if args.check:
+                load_config(args.check)
+                print(f"{args.check}: ok")
+                return EXIT_OK
+            print(to_toml(AppConfig()))
+            return EXIT_OK
+    except CompanionError as exc:
+        print(f"companion {args.cmd}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return EXIT_FAILSAFE
+    return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,279 @@
+"""Application configuration: TOML -> frozen dataclasses, validated once at start.
+
+Every value is checked; an error names the key (``mission.settle_s``) and the allowed range.
+``companion config --print-default`` prints the defaults as TOML.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from companion.errors import ConfigError
+from companion.estimation.estimator import EstimatorConfig
+
+
+def _check_range(section: str, obj: object, name: str, lo: float, hi: float,
+                 lo_open: bool = False) -> None:
+    v = getattr(obj, name)
+    ok = math.isfinite(v) and (v > lo if lo_open else v >= lo) and v <= hi
+    if not ok:
+        lb = "(" if lo_open else "["
+        raise ConfigError(f"{section}.{name} = {v!r}: allowed range {lb}{lo}, {hi}]")
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    url: str = "udpin://0.0.0.0:14540"        # MAVSDK URL syntax
+    backend: str = "pymavlink"                 # pymavlink | mavsdk
+    sysid: int = 1                             # our MAVLink system id (same vehicle)
+    compid: int = 191                          # MAV_COMP_ID_ONBOARD_COMPUTER
+    attitude_hz: float = 250.0                 # requested stream rates
+    position_hz: float = 100.0
+    distance_hz: float = 50.0
+    imu_hz: float = 50.0
+    connect_timeout_s: float = 20.0
+    heartbeat_timeout_s: float = 3.0           # no autopilot HEARTBEAT for this long = link lost
+
+    def __post_init__(self) -> None:
+        if self.backend not in ("pymavlink", "mavsdk"):
+            raise ConfigError(f"link.backend = {self.backend!r}: expected 'pymavlink' or 'mavsdk'")
+        if "://" not in self.url:
+            raise ConfigError(f"link.url = {self.url!r}: expected a URL such as udpin://0.0.0.0:14540")
+        for n in ("sysid", "compid"):
+            _check_range("link", self, n, 1, 255)
+        for n in ("attitude_hz", "position_hz", "distance_hz", "imu_hz"):
+            _check_range("link", self, n, 1.0, 1000.0)
+        _check_range("link", self, "connect_timeout_s", 0.1, 600.0)
+        _check_range("link", self, "heartbeat_timeout_s", 0.5, 30.0)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    rate_hz: float = 250.0                     # control loop rate
+
+    def __post_init__(self) -> None:
+        _check_range("loop", self, "rate_hz", 20.0, 1000.0)
+
+    @property
+    def period_ns(self) -> int:
+        return int(round(1e9 / self.rate_hz))
+
+
+@dataclass(frozen=True)
+class SlopeConfig:
+    roll_deg: float = 10.0                     # slope inclination as the vehicle's landing attitude
+    pitch_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check_range("slope", self, "roll_deg", -30.0, 30.0)
+        _check_range("slope", self, "pitch_deg", -30.0, 30.0)
+
+
+@dataclass(frozen=True)
+class MissionConfig:
+    prestream_s: float = 1.2                   # setpoints streamed before asking for OFFBOARD (PX4 needs > 1 s)
+    settle_s: float = 2.0                      # hover in OFFBOARD before t0 (observer + RC warm-up)
+    landing_duration_s: float = 4.0            # tf - t0
+    min_start_height_m: float = 0.3            # takeover refused below this height
+    max_start_height_m: float = 5.0
+    max_start_tilt_deg: float = 10.0
+    cut_thrust: float = 0.05                   # after touchdown (<= MPC_MANTHR_MIN + 0.01 for PX4's land detector)
+    touchdown_hold_s: float = 0.3              # after tf, ramp to cut_thrust over this time
+    disarm_timeout_s: float = 6.0              # wait this long for PX4's auto-disarm, then disarm explicitly
+    takeoff_height_m: float = 1.0              # full mission: climb to this height above the landing point
+    offboard_ack_timeout_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        _check_range("mission", self, "prestream_s", 1.0, 10.0)
+        _check_range("mission", self, "settle_s", 0.0, 30.0)
+        _check_range("mission", self, "landing_duration_s", 0.5, 30.0)
+        _check_range("mission", self, "min_start_height_m", 0.05, 10.0)
+        _check_range("mission", self, "max_start_height_m", 0.1, 50.0)
+        if self.max_start_height_m <= self.min_start_height_m:
+            raise ConfigError("mission.max_start_height_m must be > mission.min_start_height_m")
+        _check_range("mission", self, "max_start_tilt_deg", 0.5, 45.0)
+        _check_range("mission", self, "cut_thrust", 0.0, 0.2)
+        _check_range("mission", self, "touchdown_hold_s", 0.0, 5.0)
+        _check_range("mission", self, "disarm_timeout_s", 0.5, 60.0)
+        _check_range("mission", self, "takeoff_height_m", 0.3, 20.0)
+        _check_range("mission", self, "offboard_ack_timeout_s", 0.1, 10.0)
+
+
+@dataclass(frozen=True)
+class FailsafeConfig:
+    stale_telemetry_s: float = 0.1             # no accepted attitude for this long (companion clock) -> abort
+    max_height_error_m: float = 0.25           # |height - reference| during the landing -> abort
+    max_attitude_error_deg: float = 15.0
+    abort_action: str = "hold"                 # hold | land : which PX4 mode takes the vehicle on abort
+
+    def __post_init__(self) -> None:
+        _check_range("failsafe", self, "stale_telemetry_s", 0.01, 2.0)
+        _check_range("failsafe", self, "max_height_error_m", 0.01, 5.0)
+        _check_range("failsafe", self, "max_attitude_error_deg", 1.0, 90.0)
+        if self.abort_action not in ("hold", "land"):
+            raise ConfigError(f"failsafe.abort_action = {self.abort_action!r}: expected 'hold' or 'land'")
+
+
+def _controller_default() -> Any:
+    from companion.controller.config import ControllerConfig
+    return ControllerConfig()
+
+
+@dataclass(frozen=True)
+class AppConfig:
+    link: LinkConfig = field(default_factory=LinkConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    slope: SlopeConfig = field(default_factory=SlopeConfig)
+    mission: MissionConfig = field(default_factory=MissionConfig)
+    failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    controller: Any = field(default_factory=_controller_default)
+
+
+# --------------------------------------------------------------------------- loading
+def _coerce(path: str, tp: Any, value: Any) -> Any:
+    origin = typing.get_origin(tp)
+    if tp is Any:
+        return value
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{path}: expected a table, got {type(value).__name__}")
+        return from_dict(tp, value, path)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None:
+            return None
+        return _coerce(path, args[0], value)
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{path} = {value!r}: expected a number")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{path} = {value!r}: expected an integer")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path} = {value!r}: expected true or false")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{path} = {value!r}: expected a string")
+        return value
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{path} = {value!r}: expected an array")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(f"{path}[{i}]", args[0], v) for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{path}: expected {len(args)} values instead of {len(value)}")
+        return tuple(_coerce(f"{path}[{i}]", a, v) for i, (a, v) in enumerate(zip(args, value)))
+    return value
+
+
+def from_dict(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
+    """Build dataclass ``cls`` from a TOML table; unknown keys and bad types raise ConfigError."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        where = prefix or "top level"
+        raise ConfigError(f"unknown key(s) {', '.join(unknown)} in {where}; allowed: {', '.join(sorted(names))}")
+    kwargs = {}
+    for k, v in data.items():
+        tp = hints[k]
+        if tp is Any and k == "controller":
+            from companion.controller.config import ControllerConfig
+            tp = ControllerConfig
+        kwargs[k] = _coerce(f"{prefix}.{k}" if prefix else k, tp, v)
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{prefix or cls.__name__}: {exc}") from exc
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> AppConfig:
+    """Read a TOML file (or the defaults) and apply ``section.key=value`` overrides."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            data = tomllib.loads(p.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"config file {p} not found") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config file {p}: {exc}") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"config file {p}: not UTF-8 text") from None
+    for key, value in (overrides or {}).items():
+        node = data
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {key}: {part} is not a table")
+        node[parts[-1]] = value
+    return from_dict(AppConfig, data)
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``key=value`` with the value parsed as a TOML value (bare words become strings)."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected key=value")
+    key, raw = text.split("=", 1)
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key.strip(), value
+
+
+def to_dict(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj) if f.init}
+    if isinstance(obj, tuple):
+        return [to_dict(v) for v in obj]
+    return obj
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, float):
+        return repr(v) if math.isfinite(v) else ("nan" if v != v else ("inf" if v > 0 else "-inf"))
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if v is None:
+        raise ValueError("None has no TOML form")
+    return str(v)
+
+
+def to_toml(cfg: AppConfig) -> str:
+    """Serialise to TOML (round-trips through :func:`load_config`)."""
+    out: list[str] = []
+
+    def emit(table: dict[str, Any], name: str) -> None:
+        scalars = {k: v for k, v in table.items() if not isinstance(v, dict) and v is not None}
+        subs = {k: v for k, v in table.items() if isinstance(v, dict)}
+        if scalars:
+            out.append(f"[{name}]")
+            out.extend(f"{k} = {_toml_value(v)}" for k, v in scalars.items())
+            out.append("")
+        for k, v in subs.items():
+            emit(v, f"{name}.{k}")
+
+    for k, v in to_dict(cfg).items():
+        emit(v, k)
+    return "\n".join(out)

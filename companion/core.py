@@ -1,0 +1,172 @@
+"""The flight core: estimator + controller + per-tick safety checks, with no I/O and no clock.
+
+Everything that changes its state is one of three calls — :meth:`FlightCore.on_sample`,
+:meth:`FlightCore.command`, :meth:`FlightCore.tick` — each given the time it happens at. The
+recorder logs every call, so ``companion replay`` re-drives a fresh core with the same calls and
+gets the same setpoints (bit-identical in lockstep runs).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from companion.config import AppConfig
+from companion.estimation.estimator import Estimator, EstimatorConfig
+from companion.link.base import Sample
+from companion.types import AttitudeSample, RateThrustSetpoint, StateEstimate
+
+
+class Phase(enum.Enum):
+    IDLE = "idle"            # no estimate yet: sends nothing
+    HOLD = "hold"            # hover at the takeover point (pre-stream, settle, RC warm-up)
+    LANDING = "landing"      # LQT+RC over [t0, tf]
+    CUT = "cut"              # touchdown: thrust ramped down to cut_thrust, zero rates
+    ABORTED = "aborted"      # a failsafe fired: the mission hands the vehicle to PX4
+
+
+@dataclass(frozen=True, slots=True)
+class TickResult:
+    setpoint: RateThrustSetpoint | None
+    phase: Phase
+    estimate: StateEstimate | None
+    diag: dict[str, float]
+    fault: str | None = None
+
+
+class FlightCore:
+    """Owns the estimator and controller; ``tick`` is the whole control step."""
+
+    def __init__(self, cfg: AppConfig, rc_enabled: bool = True) -> None:
+        from companion.controller.pipeline import Controller  # noqa: PLC0415 (heavy import)
+        self.cfg = cfg
+        est_cfg = EstimatorConfig(**{**_fields(cfg.estimator),
+                                     "slope_roll_rad": math.radians(cfg.slope.roll_deg),
+                                     "slope_pitch_rad": math.radians(cfg.slope.pitch_deg)})
+        self.estimator = Estimator(est_cfg)
+        self.controller = Controller(cfg.controller, slope_roll_rad=math.radians(cfg.slope.roll_deg),
+                                     slope_pitch_rad=math.radians(cfg.slope.pitch_deg),
+                                     rc_enabled=rc_enabled)
+        self.controller_rc_enabled = rc_enabled
+        self.phase = Phase.IDLE
+        self.t0_s: float | None = None
+        self.tf_s: float | None = None
+        self.cut_start_s: float | None = None
+        self.cut_from_thrust = 0.0
+        self.last_att_rx_ns: int | None = None
+        self.last_setpoint: RateThrustSetpoint | None = None
+        self.fault: str | None = None
+        self.ticks = 0
+
+    # ------------------------------------------------------------------ inputs
+    def on_sample(self, sample: Sample, t_ns: int) -> None:
+        if self.estimator.update(sample) and isinstance(sample, AttitudeSample):
+            self.last_att_rx_ns = t_ns
+
+    def command(self, name: str, t_ns: int, **args: Any) -> None:
+        """Mission commands: ``hold`` (start holding here), ``land`` (plan t0 = now), ``abort``."""
+        t_s = t_ns * 1e-9
+        if name == "hold":
+            est = self.estimator.estimate()
+            if est is None:
+                raise RuntimeError("hold requested before the first estimate")
+            if self.estimator.landing_point_ne is None:
+                lp = args.get("landing_point_ne")
+                self.estimator.landing_point_ne = (tuple(lp) if lp is not None else
+                                                   (est.pos_ned_m[0], est.pos_ned_m[1]))
+            self.phase = Phase.HOLD
+        elif name == "land":
+            est = self.estimator.estimate()
+            if est is None:
+                raise RuntimeError("land requested before the first estimate")
+            self.t0_s = t_s
+            self.tf_s = t_s + self.cfg.mission.landing_duration_s
+            self.controller.plan(est, t_s)
+            self.phase = Phase.LANDING
+        elif name == "abort":
+            self.fault = self.fault or str(args.get("reason", "abort"))
+            self.phase = Phase.ABORTED
+        else:
+            raise ValueError(f"unknown core command {name!r}")
+
+    # -------------------------------------------------------------------- tick
+    def tick(self, t_ns: int) -> TickResult:
+        self.ticks += 1
+        t_s = t_ns * 1e-9
+        est = self.estimator.estimate()
+        if self.phase in (Phase.IDLE, Phase.ABORTED) or est is None:
+            return TickResult(None, self.phase, est, {}, self.fault)
+        fault = self._check(est, t_ns)
+        if fault is not None and self.phase in (Phase.HOLD, Phase.LANDING):
+            self.fault = fault
+            self.phase = Phase.ABORTED
+            return TickResult(None, self.phase, est, {}, fault)
+        if self.phase == Phase.LANDING and self.tf_s is not None and t_s >= self.tf_s:
+            self.phase = Phase.CUT
+            self.cut_start_s = t_s
+            self.cut_from_thrust = self.last_setpoint.thrust_norm if self.last_setpoint else 0.0
+        if self.phase == Phase.CUT:
+            assert self.cut_start_s is not None
+            hold = self.cfg.mission.touchdown_hold_s
+            a = 1.0 if hold <= 0 else min(1.0, (t_s - self.cut_start_s) / hold)
+            thrust = (1 - a) * self.cut_from_thrust + a * self.cfg.mission.cut_thrust
+            sp = RateThrustSetpoint(0.0, 0.0, 0.0, min(thrust, self.cut_from_thrust) if a < 1 else
+                                    self.cfg.mission.cut_thrust)
+            self.last_setpoint = sp
+            return TickResult(sp, self.phase, est, {"cut_fraction": a})
+        sp, diag = self.controller.step(est, t_s)
+        if not sp.is_finite():
+            self.fault = "controller produced a non-finite setpoint"
+            self.phase = Phase.ABORTED
+            return TickResult(None, self.phase, est, {}, self.fault)
+        self.last_setpoint = sp
+        d = _diag_dict(diag)
+        if self.phase == Phase.LANDING:
+            err = self._tracking_fault(est, d)
+            if err is not None:
+                self.fault = err
+                self.phase = Phase.ABORTED
+                return TickResult(None, self.phase, est, d, err)
+        return TickResult(sp, self.phase, est, d)
+
+    def _check(self, est: StateEstimate, t_ns: int) -> str | None:
+        if not est.is_finite():
+            return "estimator fault: non-finite estimate"
+        if self.last_att_rx_ns is not None:
+            age = (t_ns - self.last_att_rx_ns) * 1e-9
+            if age > self.cfg.failsafe.stale_telemetry_s:
+                return f"stale telemetry: no attitude for {age * 1e3:.0f} ms"
+        fault = self.estimator.freshness_fault()
+        if fault is not None:
+            return f"estimator fault: {fault}"
+        return None
+
+    def _tracking_fault(self, est: StateEstimate, d: dict[str, float]) -> str | None:
+        fs = self.cfg.failsafe
+        ref_h = d.get("ref_height_m")
+        if ref_h is not None and math.isfinite(ref_h) and abs(est.height_m - ref_h) > fs.max_height_error_m:
+            return (f"predicted touchdown error too large: height {est.height_m:.3f} m vs reference "
+                    f"{ref_h:.3f} m")
+        for ch, val in (("roll", est.roll_rad), ("pitch", est.pitch_rad)):
+            ref = d.get(f"ref_{ch}_rad")
+            if ref is not None and math.isfinite(ref) and abs(val - ref) > math.radians(fs.max_attitude_error_deg):
+                return f"predicted touchdown error too large: {ch} {math.degrees(val):.1f}° vs reference {math.degrees(ref):.1f}°"
+        return None
+
+
+def _fields(obj: Any) -> dict[str, Any]:
+    import dataclasses
+    return {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj) if f.init}
+
+
+def _diag_dict(diag: Any) -> dict[str, float]:
+    if isinstance(diag, dict):
+        return diag
+    if hasattr(diag, "as_dict"):
+        return diag.as_dict()
+    import dataclasses
+    if dataclasses.is_dataclass(diag):
+        return {k: v for k, v in dataclasses.asdict(diag).items()}
+    return {}

@@ -1,0 +1,188 @@
+"""``companion demo``: the in-process SITL in lockstep, flown by the real companion over real MAVLink bytes.
+
+The driver advances the simulation one physics step (1 ms) at a time until the companion's next
+clock deadline, delivering every byte the autopilot emits to the companion's in-memory transport
+(and every byte the companion writes to the autopilot). Then it moves the companion's
+:class:`~companion.clock.ManualClock` to the simulation time and lets the event loop settle.
+The run is deterministic for a given seed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from companion.clock import ManualClock, settle
+from companion.config import AppConfig
+from companion.core import Phase, TickResult
+from companion.mission import Mission, MissionResult
+from companion.recording.base import NullRecorder, Recorder
+
+
+@dataclass(frozen=True)
+class DemoOptions:
+    slope_roll_deg: float = 10.0
+    slope_pitch_deg: float = 0.0
+    height_m: float = 1.0
+    seed: int = 0
+    rc: bool = True
+    mismatch: str = "none"          # none | paper
+    wind_m_s: float = 0.0           # steady wind from the north (blowing towards +north)
+    gust_m_s: float = 0.0
+    latency_ms: float = 10.0
+    noise: bool = True
+    max_sim_s: float = 60.0
+
+
+@dataclass
+class DemoResult:
+    mission: MissionResult
+    truth: dict[str, Any]
+    metrics: dict[str, Any]
+    trace: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def build_sim(opts: DemoOptions):
+    from sitl.plant import PlantConfig
+    from sitl.sim import SimConfig, Simulation
+    from sitl.vehicle import mismatch_paper, paper_vehicle
+
+    nominal = paper_vehicle()
+    true = mismatch_paper(nominal) if opts.mismatch == "paper" else None
+    kw: dict[str, Any] = dict(nominal=nominal, true=true, slope_roll_deg=opts.slope_roll_deg,
+                              slope_pitch_deg=opts.slope_pitch_deg, start="hover",
+                              start_height_m=opts.height_m, wind_ned_m_s=(opts.wind_m_s, 0.0, 0.0),
+                              gust_std_m_s=opts.gust_m_s)
+    names = {f.name for f in dataclasses.fields(PlantConfig)}
+    if not opts.noise:
+        for k in ("xi_force_std_n", "xi_torque_std_nm"):
+            if k in names:
+                kw[k] = 0.0
+        if "sensor_noise" in names:
+            kw["sensor_noise"] = False
+    plant_cfg = PlantConfig(**{k: v for k, v in kw.items() if k in names})
+    return Simulation(SimConfig(plant=plant_cfg, seed=opts.seed, latency_ms=opts.latency_ms))
+
+
+def _truth_height(sim) -> float:
+    p = sim.plant.state.pos_ned_m
+    return float(sim.plant.surface_height_below(float(p[0]), float(p[1])) - p[2])
+
+
+def _truth_euler(sim) -> tuple[float, float, float]:
+    w, x, y, z = (float(v) for v in sim.plant.state.q_wxyz)
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+async def run_lockstep(cfg: AppConfig, opts: DemoOptions, recorder: Recorder | None = None,
+                       sim=None) -> DemoResult:
+    from companion.link.pymavlink_link import PymavlinkLink
+    from companion.link.transport import MemoryTransport
+
+    sim = sim if sim is not None else build_sim(opts)
+    clock = ManualClock(0)
+    transport = MemoryTransport(sim.write)
+    sim.set_receiver(transport.feed)
+    link = PymavlinkLink(transport, clock=clock, sysid=cfg.link.sysid, compid=cfg.link.compid)
+    rec = recorder or NullRecorder()
+    mission = Mission(cfg, link, clock, recorder=rec, rc_enabled=opts.rc)
+    trace: dict[str, list[float]] = {k: [] for k in (
+        "t", "phase", "height", "roll", "pitch", "ref_height", "ref_roll", "ref_pitch",
+        "north", "east", "thrust", "height_est", "roll_est")}
+
+    def on_tick(res: TickResult, t_ns: int) -> None:
+        if res.setpoint is None:
+            return
+        r, p, _ = _truth_euler(sim)
+        d = res.diag
+        trace["t"].append(t_ns * 1e-9)
+        trace["phase"].append({Phase.HOLD: 0, Phase.LANDING: 1, Phase.CUT: 2}.get(res.phase, -1))
+        trace["height"].append(_truth_height(sim))
+        trace["roll"].append(r)
+        trace["pitch"].append(p)
+        trace["ref_height"].append(float(d.get("ref_height_m", math.nan)))
+        trace["ref_roll"].append(float(d.get("ref_roll_rad", math.nan)))
+        trace["ref_pitch"].append(float(d.get("ref_pitch_rad", math.nan)))
+        pos = sim.plant.state.pos_ned_m
+        trace["north"].append(float(pos[0]))
+        trace["east"].append(float(pos[1]))
+        trace["thrust"].append(res.setpoint.thrust_norm)
+        trace["height_est"].append(res.estimate.height_m if res.estimate else math.nan)
+        trace["roll_est"].append(res.estimate.roll_rad if res.estimate else math.nan)
+
+    mission.on_tick = on_tick
+    wall0 = time.perf_counter()
+    task = asyncio.create_task(mission.run(takeover=True), name="mission")
+    step_ns = int(round(sim.cfg.physics_dt_s * 1e9)) if hasattr(sim, "cfg") else 1_000_000
+    sim_ns = 0
+    max_ns = int(opts.max_sim_s * 1e9)
+    await settle()
+    while not task.done():
+        nd = clock.next_deadline_ns()
+        target = nd if nd is not None else sim_ns + step_ns
+        target = min(target, max_ns)
+        while sim_ns < target:
+            sim.step()
+            sim_ns += step_ns
+        clock.advance_to(sim_ns)
+        await settle()
+        if sim_ns >= max_ns:
+            task.cancel()
+            break
+    try:
+        mres = await task
+    except asyncio.CancelledError:
+        from companion.mission import Outcome
+        mres = MissionResult(Outcome.ABORTED, reason=f"simulation time limit {opts.max_sim_s} s reached")
+    await link.close()
+    wall = time.perf_counter() - wall0
+    truth = sim.result()
+    tr = {k: np.asarray(v, dtype=float) for k, v in trace.items()}
+    metrics = compute_metrics(mres, truth, tr, sim_ns * 1e-9, wall)
+    rec.log("/result", clock.now_ns(), {k: v for k, v in metrics.items()
+                                         if isinstance(v, (int, float, bool, str)) or v is None})
+    return DemoResult(mres, truth, metrics, tr)
+
+
+def compute_metrics(mres: MissionResult, truth: dict[str, Any], tr: dict[str, np.ndarray],
+                    sim_s: float, wall_s: float) -> dict[str, Any]:
+    nan = float("nan")
+    m: dict[str, Any] = {
+        "landed_ok": bool(truth.get("landed_ok", False)) and mres.ok,
+        "mission_ok": mres.ok, "mission_reason": mres.reason,
+        "touchdown_time_s": truth.get("touchdown_time_s"),
+        "touchdown_attitude_error_rad": truth.get("attitude_error_rad"),
+        "touchdown_roll_error_rad": truth.get("roll_error_rad"),
+        "touchdown_pitch_error_rad": truth.get("pitch_error_rad"),
+        "normal_speed_mps": truth.get("normal_speed_mps"),
+        "tangential_speed_mps": truth.get("tangential_speed_mps"),
+        "landing_point_error_m": truth.get("landing_point_error_m"),
+        "leg_spread_m": truth.get("leg_spread_m"),
+        "slid_m": truth.get("slid_m"), "tipped": truth.get("tipped"),
+        "t0_s": mres.t0_s, "tf_s": mres.tf_s,
+        "sim_s": sim_s, "wall_s": wall_s, "rtf": sim_s / wall_s if wall_s > 0 else nan,
+        "loop_ticks": mres.loop.ticks, "loop_missed_ticks": mres.loop.missed,
+        "estimator_rejected": sum(mres.rejected.values()),
+    }
+    t = tr.get("t", np.zeros(0))
+    if mres.t0_s is not None and mres.tf_s is not None and t.size:
+        w = (t >= mres.t0_s) & (t <= mres.tf_s)
+        if w.any():
+            m["roll_rmse_rad"] = float(np.sqrt(np.nanmean((tr["roll"][w] - tr["ref_roll"][w]) ** 2)))
+            m["height_rmse_m"] = float(np.sqrt(np.nanmean((tr["height"][w] - tr["ref_height"][w]) ** 2)))
+        k = int(np.searchsorted(t, mres.tf_s))
+        k = min(max(k - 1, 0), t.size - 1)
+        m["height_error_at_tf_m"] = float(tr["height"][k] - tr["ref_height"][k])
+        m["roll_error_at_tf_rad"] = float(tr["roll"][k] - tr["ref_roll"][k])
+    for key in ("roll_rmse_rad", "height_rmse_m", "height_error_at_tf_m"):
+        m.setdefault(key, nan)
+    return m

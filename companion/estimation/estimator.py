@@ -1,0 +1,201 @@
+"""Telemetry samples -> :class:`~companion.types.StateEstimate`; pure, no I/O, no clock.
+
+Height above the slope
+----------------------
+The slope is a plane with a known unit normal ``n`` (pointing up, out of the surface; NED
+coordinates) and an unknown offset ``c`` (the plane is ``{x : n·x = c}``). Each valid
+rangefinder sample measures along the body +z axis from its mount point ``p_r`` (FRD, relative to
+the CoM): the hit point is ``h = p + R (p_r + r e_z)``, so ``c_meas = n·h``. ``c`` is constant for a
+fixed surface, so we low-pass it (first order, time constant ``plane_tau_s``); it also absorbs a
+slow drift of the EKF's vertical position. Between range samples the height comes from the EKF
+position at its full rate:
+
+    height = (c - n·p) / (n·e_down)           (vertical CoM-to-plane distance, metres)
+    vz_up  = -(n·v) / (n·e_down)              (d(height)/dt, positive up)
+
+Rejection rules (counted per reason in :attr:`Estimator.rejected`, never propagated): a sample with
+a non-finite field, a sample whose PX4 timestamp is not newer than the last accepted one of its
+kind (duplicate or late/out of order), a rangefinder sample out of its [min, max] range.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+
+from companion.types import (AttitudeSample, DistanceSample, ImuSample, LocalPositionSample,
+                             StateEstimate)
+
+
+def slope_normal_ned(slope_roll_rad: float, slope_pitch_rad: float) -> tuple[float, float, float]:
+    """Upward unit normal of a slope, NED.
+
+    Definition (shared with the SITL): the normal equals ``-(body z axis)`` of a vehicle at attitude
+    roll = slope_roll, pitch = slope_pitch, yaw = 0 (ZYX Euler). Body z in NED is the third column
+    of R = Rz(ψ) Ry(θ) Rx(φ): (cφ sθ cψ + sφ sψ, cφ sθ sψ − sφ cψ, cφ cθ) with ψ = 0.
+    """
+    cr, sr = math.cos(slope_roll_rad), math.sin(slope_roll_rad)
+    cp, sp = math.cos(slope_pitch_rad), math.sin(slope_pitch_rad)
+    zb = (cr * sp, -sr, cr * cp)
+    return (-zb[0], -zb[1], -zb[2])
+
+
+def euler_to_dcm(roll: float, pitch: float, yaw: float) -> tuple[tuple[float, float, float], ...]:
+    """Rotation matrix FRD -> NED for ZYX Euler angles, as a tuple of rows."""
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    return ((cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy),
+            (cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy),
+            (-sp, sr * cp, cr * cp))
+
+
+@dataclass(frozen=True, slots=True)
+class EstimatorConfig:
+    slope_roll_rad: float = 0.0
+    slope_pitch_rad: float = 0.0
+    rangefinder_pos_frd_m: tuple[float, float, float] = (0.0, 0.0, 0.05)
+    plane_tau_s: float = 0.3          # low-pass of the plane offset from the rangefinder
+    landing_point_ned_m: tuple[float, float] | None = None   # None: set by the mission at takeover
+    max_attitude_age_s: float = 0.05  # staleness limits on PX4's clock, relative to the newest sample
+    max_position_age_s: float = 0.2
+    max_range_age_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        from companion.errors import ConfigError
+        for name in ("slope_roll_rad", "slope_pitch_rad"):
+            v = getattr(self, name)
+            if not math.isfinite(v) or abs(v) > math.radians(45):
+                raise ConfigError(f"estimator.{name} = {v!r}: expected a finite angle within ±45°")
+        for name in ("plane_tau_s", "max_attitude_age_s", "max_position_age_s", "max_range_age_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"estimator.{name} = {v!r}: expected a finite value > 0")
+        if len(self.rangefinder_pos_frd_m) != 3 or not all(math.isfinite(v) for v in self.rangefinder_pos_frd_m):
+            raise ConfigError("estimator.rangefinder_pos_frd_m: expected 3 finite numbers")
+
+
+@dataclass(slots=True)
+class Estimator:
+    """Keeps the newest accepted sample of each kind and fuses them on demand."""
+
+    cfg: EstimatorConfig
+    att: AttitudeSample | None = None
+    pos: LocalPositionSample | None = None
+    rng: DistanceSample | None = None
+    imu: ImuSample | None = None
+    plane_c: float | None = None
+    landing_point_ne: tuple[float, float] | None = None
+    rejected: Counter = field(default_factory=Counter)
+    accepted: Counter = field(default_factory=Counter)
+    _n: tuple[float, float, float] = (0.0, 0.0, -1.0)
+
+    def __post_init__(self) -> None:
+        self.set_slope(self.cfg.slope_roll_rad, self.cfg.slope_pitch_rad)
+        if self.cfg.landing_point_ned_m is not None:
+            self.landing_point_ne = tuple(self.cfg.landing_point_ned_m)  # type: ignore[assignment]
+
+    def set_slope(self, roll_rad: float, pitch_rad: float) -> None:
+        self._n = slope_normal_ned(roll_rad, pitch_rad)
+        self.plane_c = None
+
+    # ------------------------------------------------------------------ inputs
+    def _reject(self, reason: str) -> bool:
+        self.rejected[reason] += 1
+        return False
+
+    def update(self, s: object) -> bool:
+        """Offer one sample; returns True if accepted."""
+        if isinstance(s, AttitudeSample):
+            vals = (s.t_boot_s, s.roll_rad, s.pitch_rad, s.yaw_rad, s.rollspeed_rad_s,
+                    s.pitchspeed_rad_s, s.yawspeed_rad_s)
+            if not all(math.isfinite(v) for v in vals):
+                return self._reject("attitude_nonfinite")
+            if self.att is not None and s.t_boot_s <= self.att.t_boot_s:
+                return self._reject("attitude_not_newer")
+            self.att = s
+        elif isinstance(s, LocalPositionSample):
+            if not all(math.isfinite(v) for v in (s.t_boot_s, *s.pos_ned_m, *s.vel_ned_m_s)):
+                return self._reject("position_nonfinite")
+            if self.pos is not None and s.t_boot_s <= self.pos.t_boot_s:
+                return self._reject("position_not_newer")
+            self.pos = s
+        elif isinstance(s, DistanceSample):
+            if not (math.isfinite(s.t_boot_s) and math.isfinite(s.distance_m)):
+                return self._reject("range_invalid")
+            if not (s.min_m <= s.distance_m <= s.max_m):
+                return self._reject("range_out_of_limits")
+            if self.rng is not None and s.t_boot_s <= self.rng.t_boot_s:
+                return self._reject("range_not_newer")
+            prev_t = self.rng.t_boot_s if self.rng is not None else None
+            self.rng = s
+            self._fuse_range(s, prev_t)
+        elif isinstance(s, ImuSample):
+            if not all(math.isfinite(v) for v in (s.t_boot_s, *s.acc_frd_m_s2, *s.gyro_frd_rad_s)):
+                return self._reject("imu_nonfinite")
+            if self.imu is not None and s.t_boot_s <= self.imu.t_boot_s:
+                return self._reject("imu_not_newer")
+            self.imu = s
+        else:
+            return False
+        self.accepted[type(s).__name__] += 1
+        return True
+
+    def _fuse_range(self, s: DistanceSample, prev_t: float | None) -> None:
+        """Update the plane offset from a range sample, using attitude and position at that time."""
+        if self.att is None or self.pos is None:
+            return
+        R = euler_to_dcm(self.att.roll_rad, self.att.pitch_rad, self.att.yaw_rad)
+        px, py, pz = self.cfg.rangefinder_pos_frd_m
+        pz += s.distance_m
+        h = [self.pos.pos_ned_m[i] + R[i][0] * px + R[i][1] * py + R[i][2] * pz for i in range(3)]
+        n = self._n
+        c_meas = n[0] * h[0] + n[1] * h[1] + n[2] * h[2]
+        if self.plane_c is None:
+            self.plane_c = c_meas
+        else:
+            dt = 0.1 if prev_t is None else s.t_boot_s - prev_t
+            a = min(1.0, dt / self.cfg.plane_tau_s)
+            self.plane_c += a * (c_meas - self.plane_c)
+
+    # ----------------------------------------------------------------- outputs
+    def ready(self) -> bool:
+        return self.att is not None and self.pos is not None and self.plane_c is not None
+
+    def freshness_fault(self) -> str | None:
+        """Name of the first stale input (on PX4's clock, relative to the newest sample), or None."""
+        if not self.ready():
+            return "no_estimate_yet"
+        assert self.att is not None and self.pos is not None and self.rng is not None
+        newest = max(self.att.t_boot_s, self.pos.t_boot_s, self.rng.t_boot_s)
+        if newest - self.att.t_boot_s > self.cfg.max_attitude_age_s:
+            return "attitude_stale"
+        if newest - self.pos.t_boot_s > self.cfg.max_position_age_s:
+            return "position_stale"
+        if newest - self.rng.t_boot_s > self.cfg.max_range_age_s:
+            return "range_stale"
+        return None
+
+    def estimate(self) -> StateEstimate | None:
+        if not self.ready():
+            return None
+        a, p = self.att, self.pos
+        assert a is not None and p is not None and self.plane_c is not None
+        n = self._n
+        nd = n[2]  # n · e_down (negative: normal points up)
+        pn = n[0] * p.pos_ned_m[0] + n[1] * p.pos_ned_m[1] + n[2] * p.pos_ned_m[2]
+        nv = n[0] * p.vel_ned_m_s[0] + n[1] * p.vel_ned_m_s[1] + n[2] * p.vel_ned_m_s[2]
+        # CoM + t e_down lies on the plane: n·p + t nd = c  ->  t = (c - n·p)/nd  (t > 0 above it)
+        height = (self.plane_c - pn) / nd
+        vz_up = -nv / nd
+        lp = self.landing_point_ne or (0.0, 0.0)
+        return StateEstimate(
+            t_boot_s=max(a.t_boot_s, p.t_boot_s),
+            height_m=height, vz_up_m_s=vz_up,
+            roll_rad=a.roll_rad, pitch_rad=a.pitch_rad, yaw_rad=a.yaw_rad,
+            rates_frd_rad_s=(a.rollspeed_rad_s, a.pitchspeed_rad_s, a.yawspeed_rad_s),
+            pos_ned_m=(p.pos_ned_m[0] - lp[0], p.pos_ned_m[1] - lp[1], p.pos_ned_m[2]),
+            vel_ned_m_s=p.vel_ned_m_s,
+            valid=self.freshness_fault() is None,
+        )

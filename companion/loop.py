@@ -1,0 +1,78 @@
+"""Fixed-rate loop on absolute deadlines.
+
+``run_fixed_rate`` calls ``tick(t_deadline_ns)`` at ``t0 + k·period``. When a tick ends after the
+next deadline, the missed slots are counted and skipped (never burst to catch up). Timing of every
+tick (deadline, start, end) is handed to ``on_timing`` for the recorder and the benchmarks.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import enum
+import logging
+from dataclasses import dataclass, field
+from typing import Callable
+
+from companion.clock import Clock
+
+log = logging.getLogger(__name__)
+
+
+class ExitReason(enum.Enum):
+    STOPPED = "stopped by the mission"
+    TICK_ERROR = "the tick raised an exception"
+
+
+@dataclass(slots=True)
+class LoopStats:
+    ticks: int = 0
+    missed: int = 0
+    late_start_max_ns: int = 0
+    lateness_ns: list[int] = field(default_factory=list)   # start - deadline, bounded
+    duration_ns: list[int] = field(default_factory=list)   # end - start, bounded
+    keep: int = 200_000
+
+    def add(self, deadline: int, start: int, end: int) -> None:
+        self.ticks += 1
+        late = start - deadline
+        self.late_start_max_ns = max(self.late_start_max_ns, late)
+        if len(self.lateness_ns) < self.keep:
+            self.lateness_ns.append(late)
+            self.duration_ns.append(end - start)
+
+
+TickFn = Callable[[int], bool]
+TimingFn = Callable[[int, int, int, int], None]
+
+
+async def run_fixed_rate(clock: Clock, period_ns: int, tick: TickFn, *,
+                         stats: LoopStats | None = None, on_timing: TimingFn | None = None,
+                         t0_ns: int | None = None) -> ExitReason:
+    """Run ``tick`` until it returns False.
+
+    ``tick(deadline_ns) -> bool`` is synchronous: it must not await (the whole point of the loop is
+    that nothing can delay a setpoint once its slot has started).
+    """
+    if period_ns <= 0:
+        raise ValueError(f"period_ns must be > 0, got {period_ns}")
+    stats = stats if stats is not None else LoopStats()
+    deadline = clock.now_ns() if t0_ns is None else t0_ns
+    while True:
+        await clock.sleep_until(deadline)
+        start = clock.now_ns()
+        try:
+            keep_going = tick(deadline)
+        except Exception:
+            log.exception("control tick raised; loop stops, mission handles the failsafe")
+            return ExitReason.TICK_ERROR
+        end = clock.now_ns()
+        stats.add(deadline, start, end)
+        if on_timing is not None:
+            on_timing(deadline, start, end, stats.missed)
+        if not keep_going:
+            return ExitReason.STOPPED
+        deadline += period_ns
+        if end > deadline:
+            skipped = (end - deadline) // period_ns + 1
+            stats.missed += skipped
+            deadline += skipped * period_ns

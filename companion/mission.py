@@ -1,0 +1,312 @@
+"""The landing mission: takeover (or take-off), OFFBOARD, settle, LQT+RC landing, touchdown, disarm.
+
+The mission is the only place that sequences the vehicle. It owns the control-loop task and reacts
+to failsafes (stale telemetry, estimator fault, offboard rejected or lost, link loss, tracking error
+too large, user abort). On a failsafe in the air it hands the vehicle to PX4 (Hold by default, or
+Land) and stops streaming; PX4's own COM_OF_LOSS_T failsafe covers the case where even that
+command cannot get through.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import enum
+import json
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from companion.clock import Clock
+from companion.config import AppConfig, to_dict
+from companion.core import FlightCore, Phase, TickResult
+from companion.errors import CommandRejected, FailsafeError, LinkError, LinkTimeout
+from companion.link.base import (PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_AUTO_TAKEOFF, PX4_MAIN_AUTO,
+                                 PX4_MAIN_OFFBOARD, AutopilotLink)
+from companion.loop import LoopStats, run_fixed_rate
+from companion.recording.base import NullRecorder, Recorder
+from companion.types import VehicleStatus
+
+log = logging.getLogger(__name__)
+
+MAV_LANDED_STATE_ON_GROUND = 1
+MAV_LANDED_STATE_IN_AIR = 2
+
+
+class Outcome(enum.Enum):
+    LANDED = "landed and disarmed"
+    ABORTED = "aborted"
+
+
+@dataclass
+class MissionResult:
+    outcome: Outcome
+    reason: str = ""
+    t0_s: float | None = None
+    tf_s: float | None = None
+    loop: LoopStats = field(default_factory=LoopStats)
+    rejected: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.outcome is Outcome.LANDED
+
+
+def sample_fields(sample: Any) -> dict[str, Any]:
+    d = {"kind": type(sample).__name__}
+    for f in dataclasses.fields(sample):
+        v = getattr(sample, f.name)
+        d[f.name] = list(v) if isinstance(v, tuple) else v
+    return d
+
+
+class Mission:
+    def __init__(self, cfg: AppConfig, link: AutopilotLink, clock: Clock, *,
+                 recorder: Recorder | None = None, rc_enabled: bool = True,
+                 stop: asyncio.Event | None = None) -> None:
+        self.cfg = cfg
+        self.link = link
+        self.clock = clock
+        self.rec = recorder or NullRecorder()
+        self.core = FlightCore(cfg, rc_enabled=rc_enabled)
+        self.stop = stop or asyncio.Event()
+        self.stats = LoopStats()
+        self.state = "init"
+        self._loop_task: asyncio.Task | None = None
+        self._loop_fault: str | None = None
+        self.ticks: list[TickResult] = []
+        self.keep_ticks = False
+        self.on_tick = None   # optional callback(TickResult, t_ns) for the demo's metrics
+        self.preflight_hook = None   # optional async fn(mission) run after connecting (param checks)
+
+    # ---------------------------------------------------------------- plumbing
+    def _set_state(self, state: str, **info: Any) -> None:
+        self.state = state
+        log.info("mission: %s %s", state, info or "")
+        self.rec.log("/mission/state", self.clock.now_ns(), {"state": state, **info})
+
+    def _on_sample(self, sample: Any, t_ns: int) -> None:
+        if isinstance(sample, VehicleStatus):
+            return
+        self.rec.log("/core/sample", t_ns, sample_fields(sample))
+        self.core.on_sample(sample, t_ns)
+
+    def _command(self, name: str, **args: Any) -> None:
+        t = self.clock.now_ns()
+        self.rec.log("/core/command", t, {"name": name, "args": json.dumps(args)})
+        self.core.command(name, t, **args)
+
+    def _tick(self, t_ns: int) -> bool:
+        self.rec.log("/core/tick", t_ns, {"t_ns": t_ns})
+        res = self.core.tick(t_ns)
+        if res.setpoint is not None:
+            sp = res.setpoint
+            try:
+                self.link.send_rates(sp, int(t_ns // 1_000_000) & 0xFFFFFFFF)
+            except (LinkError, OSError) as exc:
+                self._loop_fault = f"link loss: cannot send setpoint ({exc})"
+                return False
+            self.rec.log("/control/setpoint", t_ns, {
+                "roll_rate_rad_s": sp.roll_rate_rad_s, "pitch_rate_rad_s": sp.pitch_rate_rad_s,
+                "yaw_rate_rad_s": sp.yaw_rate_rad_s, "thrust_norm": sp.thrust_norm,
+                "phase": res.phase.value})
+        if res.estimate is not None:
+            e = res.estimate
+            self.rec.log("/estimate", t_ns, {
+                "t_boot_s": e.t_boot_s, "height_m": e.height_m, "vz_up_m_s": e.vz_up_m_s,
+                "roll_rad": e.roll_rad, "pitch_rad": e.pitch_rad, "yaw_rad": e.yaw_rad,
+                "p_rad_s": e.rates_frd_rad_s[0], "q_rad_s": e.rates_frd_rad_s[1],
+                "r_rad_s": e.rates_frd_rad_s[2], "north_m": e.pos_ned_m[0], "east_m": e.pos_ned_m[1],
+                "down_m": e.pos_ned_m[2], "vn_m_s": e.vel_ned_m_s[0], "ve_m_s": e.vel_ned_m_s[1],
+                "vd_m_s": e.vel_ned_m_s[2], "valid": e.valid})
+        if res.diag:
+            self.rec.log("/control/diag", t_ns, res.diag)
+        if self.on_tick is not None:
+            self.on_tick(res, t_ns)
+        if res.phase is Phase.ABORTED:
+            self._loop_fault = res.fault or "aborted"
+            return False
+        return True
+
+    def _on_timing(self, deadline: int, start: int, end: int, missed: int) -> None:
+        self.rec.log("/loop/timing", end, {"deadline_ns": deadline, "start_ns": start,
+                                            "end_ns": end, "missed": missed,
+                                            "lateness_us": (start - deadline) / 1e3,
+                                            "compute_us": (end - start) / 1e3})
+
+    async def _sleep(self, dt_s: float) -> None:
+        await self.clock.sleep_until(self.clock.now_ns() + int(dt_s * 1e9))
+
+    async def _wait_for(self, pred, timeout_s: float, what: str, poll_s: float = 0.02) -> None:
+        deadline = self.clock.now_ns() + int(timeout_s * 1e9)
+        while not pred():
+            self._raise_if_failed()
+            if self.clock.now_ns() >= deadline:
+                raise FailsafeError(f"timed out after {timeout_s:.1f} s waiting for {what}")
+            await self._sleep(poll_s)
+
+    def _raise_if_failed(self) -> None:
+        if self.stop.is_set():
+            raise FailsafeError("user abort (Ctrl-C)")
+        if self._loop_fault is not None:
+            raise FailsafeError(self._loop_fault)
+        if self._loop_task is not None and self._loop_task.done():
+            raise FailsafeError(self._loop_fault or "control loop stopped")
+        st = self.link.status
+        if self.state in ("settle", "landing") and not self._in_offboard():
+            raise FailsafeError(f"offboard lost: vehicle now in custom_mode 0x{st.custom_mode:08x}"
+                                if st else "offboard lost")
+        if st is not None:
+            age = (self.clock.now_ns() - st.t_rx_ns) * 1e-9
+            if age > self.cfg.link.heartbeat_timeout_s:
+                raise FailsafeError(f"link loss: no HEARTBEAT for {age:.1f} s")
+
+    def _in_offboard(self) -> bool:
+        st = self.link.status
+        return st is not None and st.main_mode == PX4_MAIN_OFFBOARD
+
+    # ---------------------------------------------------------------- mission
+    async def run(self, takeover: bool = True) -> MissionResult:
+        self.rec.metadata("config_json", {"config": json.dumps(to_dict(self.cfg)),
+                                          "rc_enabled": json.dumps(self.core.controller_rc_enabled)})
+        self.link.add_sample_listener(self._on_sample)
+        self.link.add_message_listener(self.rec.log_mavlink)
+        result = MissionResult(Outcome.ABORTED, loop=self.stats)
+        try:
+            await self._fly(takeover, result)
+            result.outcome = Outcome.LANDED
+        except FailsafeError as exc:
+            result.reason = exc.reason
+            self.rec.log("/failsafe", self.clock.now_ns(), {"reason": exc.reason, "state": self.state})
+            log.error("failsafe: %s (state %s)", exc.reason, self.state)
+            await self._hand_over(exc.reason)
+        except (LinkError, CommandRejected) as exc:
+            result.reason = f"{type(exc).__name__}: {exc}"
+            self.rec.log("/failsafe", self.clock.now_ns(), {"reason": result.reason, "state": self.state})
+            await self._hand_over(result.reason)
+        finally:
+            await self._stop_loop()
+            result.t0_s, result.tf_s = self.core.t0_s, self.core.tf_s
+            result.rejected = dict(self.core.estimator.rejected)
+        return result
+
+    async def _fly(self, takeover: bool, result: MissionResult) -> None:
+        cfg = self.cfg
+        self._set_state("connecting", url=cfg.link.url)
+        await self.link.start(timeout_s=cfg.link.connect_timeout_s)
+        if self.preflight_hook is not None:
+            self._set_state("preflight_params")
+            await self.preflight_hook(self)
+        self._set_state("waiting_for_estimate")
+        await self._wait_for(lambda: self.core.estimator.ready() and self.link.status is not None,
+                             10.0, "attitude, position and rangefinder telemetry")
+        if not takeover:
+            await self._take_off()
+        self._verify_hover()
+        self._command("hold")
+        self._set_state("prestream")
+        self._loop_task = asyncio.create_task(
+            run_fixed_rate(self.clock, cfg.loop.period_ns, self._tick, stats=self.stats,
+                           on_timing=self._on_timing), name="control-loop")
+        stream_start = self.clock.now_ns()
+        await self._wait_for(lambda: (self.clock.now_ns() - stream_start) * 1e-9 >= cfg.mission.prestream_s,
+                             cfg.mission.prestream_s + 1.0, "pre-stream")
+        self._set_state("request_offboard")
+        try:
+            await self.link.set_px4_mode(PX4_MAIN_OFFBOARD, 0)
+        except CommandRejected as exc:
+            raise FailsafeError(f"offboard rejected: DO_SET_MODE answered MAV_RESULT {exc.result}") from exc
+        except LinkTimeout as exc:
+            raise FailsafeError(f"offboard rejected: no COMMAND_ACK ({exc})") from exc
+        await self._wait_for(self._in_offboard, cfg.mission.offboard_ack_timeout_s, "OFFBOARD in HEARTBEAT")
+        self._set_state("settle", seconds=cfg.mission.settle_s)
+        await self._watch(cfg.mission.settle_s)
+        self._command("land")
+        self._set_state("landing", t0_s=self.core.t0_s, tf_s=self.core.tf_s)
+        await self._wait_for(lambda: self.core.phase is Phase.CUT,
+                             cfg.mission.landing_duration_s + 1.0, "touchdown", poll_s=0.01)
+        self._set_state("touchdown")
+        await self._wait_disarm()
+        self._set_state("disarmed")
+
+    async def _wait_disarm(self) -> None:
+        """Wait for PX4's land detector + COM_DISARM_LAND; disarm explicitly if it does not come."""
+        deadline = self.clock.now_ns() + int(self.cfg.mission.disarm_timeout_s * 1e9)
+        while self.clock.now_ns() < deadline:
+            st = self.link.status
+            if st is not None and not st.armed:
+                return
+            if self._loop_fault is not None:
+                raise FailsafeError(self._loop_fault)
+            await self._sleep(0.05)
+        log.warning("no auto-disarm after %.1f s: disarming explicitly", self.cfg.mission.disarm_timeout_s)
+        self._set_state("explicit_disarm")
+        await self.link.disarm(force=False)
+        await self._wait_for(lambda: self.link.status is not None and not self.link.status.armed,
+                             2.0, "disarm in HEARTBEAT")
+
+    async def _watch(self, seconds: float) -> None:
+        """Sleep ``seconds`` of mission time while checking mode and failsafes every 20 ms."""
+        end = self.clock.now_ns() + int(seconds * 1e9)
+        while self.clock.now_ns() < end:
+            self._raise_if_failed()
+            await self._sleep(0.02)
+
+    def _verify_hover(self) -> None:
+        st = self.link.status
+        est = self.core.estimator.estimate()
+        m = self.cfg.mission
+        if st is None or not st.armed:
+            raise FailsafeError("takeover refused: vehicle is not armed")
+        if st.landed_state not in (MAV_LANDED_STATE_IN_AIR, 0):
+            raise FailsafeError(f"takeover refused: vehicle not in air (landed_state {st.landed_state})")
+        if est is None:
+            raise FailsafeError("takeover refused: no estimate")
+        if not (m.min_start_height_m <= est.height_m <= m.max_start_height_m):
+            raise FailsafeError(f"takeover refused: height {est.height_m:.2f} m outside "
+                                f"[{m.min_start_height_m}, {m.max_start_height_m}] m")
+        tilt = math.degrees(math.hypot(est.roll_rad, est.pitch_rad))
+        if tilt > m.max_start_tilt_deg:
+            raise FailsafeError(f"takeover refused: tilt {tilt:.1f}° > {m.max_start_tilt_deg}°")
+
+    async def _take_off(self) -> None:
+        """Full mission from the ground: arm, AUTO_TAKEOFF, then hold (AUTO_LOITER) above the start."""
+        self._set_state("arming")
+        st = self.link.status
+        if st is not None and st.armed:
+            raise FailsafeError("refusing to take off: vehicle already armed")
+        await self.link.arm()
+        await self._wait_for(lambda: self.link.status is not None and self.link.status.armed, 2.0, "armed")
+        self._set_state("takeoff")
+        await self.link.set_px4_mode(PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF)
+        await self._wait_for(lambda: (self.link.status is not None
+                                      and self.link.status.sub_mode == PX4_AUTO_LOITER), 30.0,
+                             "take-off to finish (AUTO_LOITER)")
+        await self._sleep(2.0)
+
+    async def _hand_over(self, reason: str) -> None:
+        """Give the vehicle to PX4 if it is in the air and we were flying it."""
+        self.core.command("abort", self.clock.now_ns(), reason=reason)
+        await self._stop_loop()
+        st = self.link.status
+        if st is None or not st.armed:
+            return
+        if self.core.phase is Phase.ABORTED and self.state in ("touchdown", "disarmed"):
+            return
+        sub = PX4_AUTO_LAND if self.cfg.failsafe.abort_action == "land" else PX4_AUTO_LOITER
+        try:
+            await self.link.set_px4_mode(PX4_MAIN_AUTO, sub)
+            self._set_state("handed_to_px4", mode="land" if sub == PX4_AUTO_LAND else "hold")
+        except (LinkError, CommandRejected) as exc:
+            log.error("could not hand over to PX4 (%s); PX4's offboard-loss failsafe will act", exc)
+            self._set_state("handover_failed", error=str(exc))
+
+    async def _stop_loop(self) -> None:
+        t = self._loop_task
+        if t is not None and not t.done():
+            t.cancel()
+            try:
+                await t
+            except asyncio.CancelledError:
+                pass
