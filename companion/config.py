@@ -122,8 +122,27 @@ class FailsafeConfig:
 
 
 def _controller_default() -> Any:
-    from companion.controller.config import ControllerConfig
-    return ControllerConfig()
+    """Defaults for the paper airframe as the SITL flies it (hover thrust 0.549; PX4 rate-loop lags
+    measured on the SITL's PX4-like rate controller with PX4's default MC_* gains)."""
+    from companion.controller.config import VehicleParams, default_config
+    vehicle = VehicleParams(mass_kg=1.6, hover_thrust_norm=0.549, arm_length_m=0.28,
+                            inertia_kg_m2=(0.0387, 0.0351, 0.0563), rate_tau_s=(0.06, 0.06, 0.16))
+    return default_config(vehicle)
+
+
+@dataclass(frozen=True)
+class GearConfig:
+    """Landing gear as the controller and the leg-clearance planner see it (nominal vehicle)."""
+
+    radius_m: float = 0.2                      # feet distance from the centre, horizontal
+    height_m: float = 0.12                     # feet below the CoM along body z
+    layout: str = "+"                          # '+': feet under the arms (front, right, back, left); 'x'
+
+    def __post_init__(self) -> None:
+        _check_range("gear", self, "radius_m", 0.02, 2.0)
+        _check_range("gear", self, "height_m", 0.0, 1.0, lo_open=True)
+        if self.layout not in ("+", "x"):
+            raise ConfigError(f"gear.layout = {self.layout!r}: expected '+' or 'x'")
 
 
 @dataclass(frozen=True)
@@ -134,23 +153,39 @@ class AppConfig:
     mission: MissionConfig = field(default_factory=MissionConfig)
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    gear: GearConfig = field(default_factory=GearConfig)
     controller: Any = field(default_factory=_controller_default)
+
+    def __post_init__(self) -> None:
+        # one source of truth: the loop rate and the landing horizon are set in [loop] and
+        # [mission]; the controller's copies follow them.
+        c = self.controller
+        if c.loop_rate_hz != self.loop.rate_hz or c.duration_s != self.mission.landing_duration_s:
+            object.__setattr__(self, "controller", dataclasses.replace(
+                c, loop_rate_hz=self.loop.rate_hz, duration_s=self.mission.landing_duration_s))
 
 
 # --------------------------------------------------------------------------- loading
-def _coerce(path: str, tp: Any, value: Any) -> Any:
+def _coerce(path: str, tp: Any, value: Any, base: Any = None) -> Any:
     origin = typing.get_origin(tp)
     if tp is Any:
         return value
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(f"{path}: expected a table, got {type(value).__name__}")
-        return from_dict(tp, value, path)
+        return from_dict(tp, value, path, base=base)
     if origin in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(tp) if a is not type(None)]
         if value is None:
             return None
-        return _coerce(path, args[0], value)
+        first: ConfigError | None = None
+        for a in args:
+            try:
+                return _coerce(path, a, value, base)
+            except ConfigError as exc:
+                first = first or exc
+        assert first is not None
+        raise first
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{path} = {value!r}: expected a number")
@@ -179,8 +214,21 @@ def _coerce(path: str, tp: Any, value: Any) -> Any:
     return value
 
 
-def from_dict(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
-    """Build dataclass ``cls`` from a TOML table; unknown keys and bad types raise ConfigError."""
+def from_dict(cls: type, data: dict[str, Any], prefix: str = "", base: Any = None) -> Any:
+    """Build dataclass ``cls`` from a TOML table; unknown keys and bad types raise ConfigError.
+
+    Keys not in the table keep their values from ``base`` (default: ``cls()``, or for the
+    controller section the application's controller defaults), so a file may give only what it
+    changes.
+    """
+    if base is None:
+        if cls.__name__ == "ControllerConfig":
+            base = _controller_default()
+        else:
+            try:
+                base = cls()
+            except TypeError:
+                base = None
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(data) - names)
@@ -193,8 +241,11 @@ def from_dict(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
         if tp is Any and k == "controller":
             from companion.controller.config import ControllerConfig
             tp = ControllerConfig
-        kwargs[k] = _coerce(f"{prefix}.{k}" if prefix else k, tp, v)
+        sub_base = getattr(base, k, None) if base is not None else None
+        kwargs[k] = _coerce(f"{prefix}.{k}" if prefix else k, tp, v, sub_base)
     try:
+        if base is not None:
+            return dataclasses.replace(base, **kwargs)
         return cls(**kwargs)
     except ConfigError:
         raise

@@ -8,6 +8,7 @@ gets the same setpoints (bit-identical in lockstep runs).
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from dataclasses import dataclass
@@ -41,14 +42,17 @@ class FlightCore:
 
     def __init__(self, cfg: AppConfig, rc_enabled: bool = True) -> None:
         from companion.controller.pipeline import Controller  # noqa: PLC0415 (heavy import)
+        from companion.controller.reference import GearGeometry, Slope
         self.cfg = cfg
         est_cfg = EstimatorConfig(**{**_fields(cfg.estimator),
                                      "slope_roll_rad": math.radians(cfg.slope.roll_deg),
                                      "slope_pitch_rad": math.radians(cfg.slope.pitch_deg)})
         self.estimator = Estimator(est_cfg)
-        self.controller = Controller(cfg.controller, slope_roll_rad=math.radians(cfg.slope.roll_deg),
-                                     slope_pitch_rad=math.radians(cfg.slope.pitch_deg),
-                                     rc_enabled=rc_enabled)
+        ccfg = cfg.controller if cfg.controller.rc_enabled == rc_enabled else dataclasses.replace(
+            cfg.controller, rc_enabled=rc_enabled)
+        self.controller = Controller(
+            ccfg, Slope(math.radians(cfg.slope.roll_deg), math.radians(cfg.slope.pitch_deg), 0.0),
+            GearGeometry.symmetric(cfg.gear.radius_m, cfg.gear.height_m, layout=cfg.gear.layout))
         self.controller_rc_enabled = rc_enabled
         self.phase = Phase.IDLE
         self.t0_s: float | None = None
@@ -145,12 +149,12 @@ class FlightCore:
 
     def _tracking_fault(self, est: StateEstimate, d: dict[str, float]) -> str | None:
         fs = self.cfg.failsafe
-        ref_h = d.get("ref_height_m")
+        ref_h = d.get("y_ref_height")
         if ref_h is not None and math.isfinite(ref_h) and abs(est.height_m - ref_h) > fs.max_height_error_m:
             return (f"predicted touchdown error too large: height {est.height_m:.3f} m vs reference "
                     f"{ref_h:.3f} m")
         for ch, val in (("roll", est.roll_rad), ("pitch", est.pitch_rad)):
-            ref = d.get(f"ref_{ch}_rad")
+            ref = d.get(f"y_ref_{ch}")
             if ref is not None and math.isfinite(ref) and abs(val - ref) > math.radians(fs.max_attitude_error_deg):
                 return f"predicted touchdown error too large: {ch} {math.degrees(val):.1f}° vs reference {math.degrees(ref):.1f}°"
         return None
@@ -165,7 +169,8 @@ def _diag_dict(diag: Any) -> dict[str, float]:
     if isinstance(diag, dict):
         return diag
     if hasattr(diag, "as_dict"):
-        return diag.as_dict()
+        # flat names without dots, so Foxglove message paths (/control/diag.y_ref_roll) work
+        return {k.replace(".", "_"): v for k, v in diag.as_dict().items()}
     import dataclasses
     if dataclasses.is_dataclass(diag):
         return {k: v for k, v in dataclasses.asdict(diag).items()}

@@ -109,9 +109,9 @@ async def run_lockstep(cfg: AppConfig, opts: DemoOptions, recorder: Recorder | N
         trace["height"].append(_truth_height(sim))
         trace["roll"].append(r)
         trace["pitch"].append(p)
-        trace["ref_height"].append(float(d.get("ref_height_m", math.nan)))
-        trace["ref_roll"].append(float(d.get("ref_roll_rad", math.nan)))
-        trace["ref_pitch"].append(float(d.get("ref_pitch_rad", math.nan)))
+        trace["ref_height"].append(float(d.get("y_ref_height", math.nan)))
+        trace["ref_roll"].append(float(d.get("y_ref_roll", math.nan)))
+        trace["ref_pitch"].append(float(d.get("y_ref_pitch", math.nan)))
         pos = sim.plant.state.pos_ned_m
         trace["north"].append(float(pos[0]))
         trace["east"].append(float(pos[1]))

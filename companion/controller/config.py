@@ -1,0 +1,463 @@
+"""Configuration of the landing controller: frozen dataclasses, validated once at construction.
+
+Everything here is plain data (floats, ints, tuples) so a config can be read from TOML, compared and
+hashed. Matrices (weights) are accepted as scalars, nested sequences or arrays and normalised to
+tuples of tuples of float. Checks that need the channel models (controllability, observability,
+weight shapes against the model, minimum phase) are done when the :class:`~.pipeline.Controller` is
+built, and also raise :class:`~companion.errors.ConfigError` / :class:`~companion.errors.DimensionError`
+naming the parameter.
+
+Channels are always ordered ``("height", "roll", "pitch", "yaw")`` (:data:`CHANNELS`).
+
+Weights follow the paper's continuous cost (12): ``q1``, ``r`` are cost *densities* per second and
+``s1`` is the terminal weight; the discrete sweep multiplies ``q1`` and ``r`` by the loop period (a
+Riemann sum of (12)), so the weights keep their meaning when the loop rate changes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Union
+
+import numpy as np
+
+from companion.errors import CompanionError, ConfigError, DimensionError
+
+__all__ = [
+    "CHANNELS",
+    "Matrix",
+    "PlanError",
+    "VehicleParams",
+    "ChannelConfig",
+    "ActuationLimits",
+    "ControllerConfig",
+    "as_matrix",
+    "paper_vehicle",
+    "default_config",
+]
+
+CHANNELS: tuple[str, str, str, str] = ("height", "roll", "pitch", "yaw")
+
+Matrix = tuple[tuple[float, ...], ...]
+MatrixLike = Union[float, int, Sequence, np.ndarray]
+
+
+class PlanError(CompanionError, ValueError):
+    """A landing plan cannot be made from this state (non-finite estimate, leg clearance infeasible).
+
+    Defined here because ``companion/errors.py`` is shared; the lead may move it there.
+    """
+
+
+def _finite(name: str, value: float) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{name}: expected a number, got {value!r}") from exc
+    if not math.isfinite(v):
+        raise ConfigError(f"{name}: expected a finite number, got {v!r}")
+    return v
+
+
+def _positive(name: str, value: float) -> float:
+    v = _finite(name, value)
+    if v <= 0.0:
+        raise ConfigError(f"{name}: expected > 0, got {v!r}")
+    return v
+
+
+def _nonneg(name: str, value: float) -> float:
+    v = _finite(name, value)
+    if v < 0.0:
+        raise ConfigError(f"{name}: expected >= 0, got {v!r}")
+    return v
+
+
+def _tuple_of(name: str, value: Sequence[float], n: int, check) -> tuple[float, ...]:
+    try:
+        seq = tuple(value)
+    except TypeError as exc:
+        raise DimensionError(f"{name}: expected a sequence of {n} numbers, got {value!r}") from exc
+    if len(seq) != n:
+        raise DimensionError(f"{name}: expected {n} values instead of {len(seq)}")
+    return tuple(check(f"{name}[{i}]", v) for i, v in enumerate(seq))
+
+
+def as_matrix(name: str, value: MatrixLike, *, shape: tuple[int, int] | None = None) -> Matrix:
+    """Normalise a scalar / nested sequence / array to a finite 2-D matrix (tuple of tuples).
+
+    Parameters
+    ----------
+    name : str
+        Parameter name used in error messages.
+    value : float or (r, c) array_like
+        A scalar means a (1, 1) matrix.
+    shape : (int, int), optional
+        Expected shape.
+
+    Raises
+    ------
+    DimensionError
+        Not 2-D (after scalar promotion) or not of ``shape``.
+    ConfigError
+        Non-numeric or non-finite entries.
+    """
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{name}: expected a numeric matrix, got {value!r}") from exc
+    if arr.ndim == 0:
+        arr = arr.reshape(1, 1)
+    if arr.ndim != 2:
+        raise DimensionError(f"{name}: expected a 2-D matrix, got an array of shape {arr.shape}")
+    if shape is not None and arr.shape != tuple(shape):
+        raise DimensionError(f"{name}: expected shape {tuple(shape)} instead of {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{name}: expected finite entries, got {arr.tolist()}")
+    return tuple(tuple(float(x) for x in row) for row in arr)
+
+
+def _check_symmetric_definite(name: str, m: Matrix, *, strict: bool) -> None:
+    arr = np.array(m, dtype=float)
+    if arr.shape[0] != arr.shape[1]:
+        raise DimensionError(f"{name}: expected a square matrix instead of shape {arr.shape}")
+    scale = max(1.0, float(np.max(np.abs(arr))))
+    if not np.allclose(arr, arr.T, rtol=0.0, atol=1e-12 * scale):
+        raise ConfigError(f"{name}: expected a symmetric matrix, got {arr.tolist()}")
+    eig = np.linalg.eigvalsh(0.5 * (arr + arr.T))
+    if strict and not np.all(eig > 0.0):
+        raise ConfigError(f"{name}: expected a positive definite matrix, eigenvalues {eig.tolist()}")
+    if not strict and not np.all(eig >= -1e-12 * scale):
+        raise ConfigError(f"{name}: expected a positive semi-definite matrix, eigenvalues {eig.tolist()}")
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleParams:
+    """Airframe parameters the channel models are built from.
+
+    Give exactly one of ``hover_thrust_norm`` and ``max_thrust_n``; the other is derived from
+    ``mass_kg * g_m_s2 = hover_thrust_norm * max_thrust_n`` (thrust linear in the command,
+    PX4 ``THR_MDL_FAC = 0``).
+
+    Attributes
+    ----------
+    mass_kg : float
+        Take-off mass, kg.
+    hover_thrust_norm : float or None
+        Collective ``thrust_norm`` (0..1) that hovers the level vehicle.
+    max_thrust_n : float or None
+        Total thrust at ``thrust_norm = 1``, N.
+    rate_tau_s : (3,) tuple of float
+        Time constant of PX4's body-rate loop per axis (roll, pitch, yaw), s (rate-interface model).
+    arm_length_m : float
+        Rotor arm ``l`` (rotor to CoM), m (torque model, eq. 3).
+    inertia_kg_m2 : (3,) tuple of float
+        ``(Ix, Iy, Iz)``, kg m^2 (torque model).
+    g_m_s2 : float
+        Gravity, m/s^2.
+    """
+
+    mass_kg: float
+    hover_thrust_norm: float | None = None
+    max_thrust_n: float | None = None
+    rate_tau_s: tuple[float, float, float] = (0.05, 0.05, 0.05)
+    arm_length_m: float = 0.25
+    inertia_kg_m2: tuple[float, float, float] = (0.03, 0.03, 0.05)
+    g_m_s2: float = 9.80665
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        set_(self, "mass_kg", _positive("vehicle.mass_kg", self.mass_kg))
+        set_(self, "g_m_s2", _positive("vehicle.g_m_s2", self.g_m_s2))
+        set_(self, "arm_length_m", _positive("vehicle.arm_length_m", self.arm_length_m))
+        set_(self, "rate_tau_s", _tuple_of("vehicle.rate_tau_s", self.rate_tau_s, 3, _positive))
+        set_(self, "inertia_kg_m2", _tuple_of("vehicle.inertia_kg_m2", self.inertia_kg_m2, 3, _positive))
+        if (self.hover_thrust_norm is None) == (self.max_thrust_n is None):
+            raise ConfigError("vehicle.hover_thrust_norm / vehicle.max_thrust_n: give exactly one of them")
+        weight = self.mass_kg * self.g_m_s2
+        if self.hover_thrust_norm is not None:
+            h = _finite("vehicle.hover_thrust_norm", self.hover_thrust_norm)
+            if not 0.0 < h < 1.0:
+                raise ConfigError(f"vehicle.hover_thrust_norm: expected in (0, 1), got {h!r}")
+            set_(self, "hover_thrust_norm", h)
+        else:
+            t = _positive("vehicle.max_thrust_n", self.max_thrust_n)
+            if t <= weight:
+                raise ConfigError(f"vehicle.max_thrust_n: {t!r} N cannot lift the weight {weight:.4g} N")
+            set_(self, "max_thrust_n", t)
+
+    @property
+    def hover_thrust(self) -> float:
+        """Hover ``thrust_norm`` (level), derived if not given."""
+        if self.hover_thrust_norm is not None:
+            return self.hover_thrust_norm
+        return self.mass_kg * self.g_m_s2 / self.max_thrust_n
+
+    @property
+    def max_thrust(self) -> float:
+        """Total thrust at ``thrust_norm = 1``, N, derived if not given."""
+        if self.max_thrust_n is not None:
+            return self.max_thrust_n
+        return self.mass_kg * self.g_m_s2 / self.hover_thrust_norm
+
+    @property
+    def thrust_gain_m_s2(self) -> float:
+        """``T_max / m``: vertical acceleration per unit ``thrust_norm`` at level attitude, m/s^2."""
+        return self.max_thrust / self.mass_kg
+
+
+@dataclass(frozen=True, slots=True)
+class ChannelConfig:
+    """Per-channel design parameters (LQT weights, RC bandwidth, reference shape, observer).
+
+    Attributes
+    ----------
+    q1 : (m, m) matrix
+        Output tracking-error weight of (12) (positive definite), per second; unit 1/(y unit)^2/s.
+    s1 : (m, m) matrix
+        Terminal weight of (12) (positive semi-definite); unit 1/(y unit)^2.
+    r : (p, p) matrix
+        Input weight of (12) (positive definite), per second; unit 1/(u unit)^2/s.
+    rc_f_rad_s : float or (p,) tuple
+        Robust filter bandwidth ``f`` of (20) per input, rad/s (> 0). Pitfall 6: about 4x the
+        tracking bandwidth.
+    ref_alpha_1_s : float
+        Sigmoid steepness ``alpha`` of the reference, 1/s (> 0).
+    ref_beta : float
+        Sigmoid shift ``beta`` (dimensionless); the mid-point sits at ``t_mid + beta/alpha``, so
+        ``beta > 0`` makes the transition later.
+    ref_start_fraction, ref_end_fraction : float
+        The transition runs over ``[t0 + start*T, t0 + end*T]`` with ``T = tf - t0``;
+        ``0 <= start < end <= 1``. Before it the reference equals the start value, after it the
+        target.
+    obs_measured : tuple of int
+        Indices of the model states the observer measures (rows of the identity), e.g. ``(0, 1)``
+        for (position, rate), ``(0,)`` for the paper's position-only measurement.
+    obs_poles_rad_s : tuple of float
+        Continuous observer poles (real, < 0), one per state, rad/s; ``A - H C`` gets these.
+    """
+
+    q1: MatrixLike
+    s1: MatrixLike
+    r: MatrixLike
+    rc_f_rad_s: float | tuple[float, ...]
+    ref_alpha_1_s: float
+    ref_beta: float = 0.0
+    ref_start_fraction: float = 0.0
+    ref_end_fraction: float = 1.0
+    obs_measured: tuple[int, ...] = (0, 1)
+    obs_poles_rad_s: tuple[float, ...] = (-30.0, -40.0)
+    name: str = field(default="channel", compare=False)
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        n = self.name
+        q1 = as_matrix(f"{n}.q1", self.q1)
+        s1 = as_matrix(f"{n}.s1", self.s1)
+        r = as_matrix(f"{n}.r", self.r)
+        _check_symmetric_definite(f"{n}.q1", q1, strict=True)
+        _check_symmetric_definite(f"{n}.s1", s1, strict=False)
+        _check_symmetric_definite(f"{n}.r", r, strict=True)
+        if len(s1) != len(q1):
+            raise DimensionError(f"{n}.s1: expected shape {(len(q1), len(q1))} (as q1) instead of "
+                                 f"{(len(s1), len(s1))}")
+        set_(self, "q1", q1)
+        set_(self, "s1", s1)
+        set_(self, "r", r)
+        f = self.rc_f_rad_s
+        f_t = (f,) if np.ndim(f) == 0 else tuple(f)
+        if len(f_t) != len(r):
+            raise DimensionError(f"{n}.rc_f_rad_s: expected {len(r)} values (one per input) instead of {len(f_t)}")
+        set_(self, "rc_f_rad_s", tuple(_positive(f"{n}.rc_f_rad_s", v) for v in f_t))
+        set_(self, "ref_alpha_1_s", _positive(f"{n}.ref_alpha_1_s", self.ref_alpha_1_s))
+        set_(self, "ref_beta", _finite(f"{n}.ref_beta", self.ref_beta))
+        a = _finite(f"{n}.ref_start_fraction", self.ref_start_fraction)
+        b = _finite(f"{n}.ref_end_fraction", self.ref_end_fraction)
+        if not 0.0 <= a < b <= 1.0:
+            raise ConfigError(f"{n}.ref_start_fraction/ref_end_fraction: expected 0 <= start < end <= 1, "
+                              f"got {a!r}, {b!r}")
+        set_(self, "ref_start_fraction", a)
+        set_(self, "ref_end_fraction", b)
+        meas = tuple(self.obs_measured)
+        if not meas or any((not isinstance(i, (int, np.integer))) or i < 0 for i in meas) \
+                or len(set(meas)) != len(meas):
+            raise ConfigError(f"{n}.obs_measured: expected distinct non-negative state indices, got {meas!r}")
+        set_(self, "obs_measured", tuple(int(i) for i in meas))
+        poles = tuple(_finite(f"{n}.obs_poles_rad_s", p) for p in self.obs_poles_rad_s)
+        if not poles or any(p >= 0.0 for p in poles):
+            raise ConfigError(f"{n}.obs_poles_rad_s: expected real poles < 0 (Hurwitz), got {poles!r}")
+        set_(self, "obs_poles_rad_s", poles)
+
+
+@dataclass(frozen=True, slots=True)
+class ActuationLimits:
+    """Limits applied to what is sent to PX4.
+
+    Attributes
+    ----------
+    thrust_min_norm, thrust_max_norm : float
+        Collective ``thrust_norm`` limits, ``0 <= min < max <= 1``.
+    rate_max_frd_rad_s : (3,) tuple of float
+        Body-rate setpoint magnitude limits (roll, pitch, yaw), rad/s. PX4 does not clamp offboard
+        rate setpoints (MC_*RATE_MAX limit only its attitude controller), so these are the limits.
+    min_tilt_cos : float
+        Lower bound of ``cos(roll) cos(pitch)`` used in the tilt compensation (and in the inverse
+        kinematics), in (0, 1]: 0.5 means tilt compensation saturates at 60 deg of tilt.
+    """
+
+    thrust_min_norm: float = 0.05
+    thrust_max_norm: float = 0.95
+    rate_max_frd_rad_s: tuple[float, float, float] = (3.5, 3.5, 2.0)
+    min_tilt_cos: float = 0.5
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        lo = _finite("limits.thrust_min_norm", self.thrust_min_norm)
+        hi = _finite("limits.thrust_max_norm", self.thrust_max_norm)
+        if not 0.0 <= lo < hi <= 1.0:
+            raise ConfigError(f"limits.thrust_min_norm/thrust_max_norm: expected 0 <= min < max <= 1, "
+                              f"got {lo!r}, {hi!r}")
+        set_(self, "thrust_min_norm", lo)
+        set_(self, "thrust_max_norm", hi)
+        set_(self, "rate_max_frd_rad_s",
+             _tuple_of("limits.rate_max_frd_rad_s", self.rate_max_frd_rad_s, 3, _positive))
+        c = _finite("limits.min_tilt_cos", self.min_tilt_cos)
+        if not 0.0 < c <= 1.0:
+            raise ConfigError(f"limits.min_tilt_cos: expected in (0, 1], got {c!r}")
+        set_(self, "min_tilt_cos", c)
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerConfig:
+    """Everything the :class:`~.pipeline.Controller` needs besides the slope and the gear.
+
+    Attributes
+    ----------
+    vehicle : VehicleParams
+    height, roll, pitch, yaw : ChannelConfig
+        Per-channel design; models are PX4 rate-interface models built from ``vehicle``.
+    limits : ActuationLimits
+    loop_rate_hz : float
+        Control loop rate; the discretisation period is ``dt_s = 1 / loop_rate_hz``.
+    duration_s : float
+        Landing horizon ``tf - t0``, s (> 0, and at least 2 loop periods).
+    latency_s : float
+        Link latency companion -> PX4 applied to the input fed to the RC and observer, s (>= 0).
+        Whole ticks are a delay line; the fractional part interpolates between two ticks.
+    rc_enabled : bool
+        Add the RC output ``v`` to ``u0`` (False: the RC still runs, for diagnostics, but ``v`` is
+        not applied; the paper's comparison).
+    clearance_margin_m : float
+        Minimum leg clearance (normal distance to the slope) the plan keeps while the attitude is
+        not yet matched, m (>= 0).
+    max_slope_rad : float
+        Largest accepted slope roll/pitch magnitude, rad, in (0, pi/2).
+    """
+
+    vehicle: VehicleParams
+    height: ChannelConfig
+    roll: ChannelConfig
+    pitch: ChannelConfig
+    yaw: ChannelConfig
+    limits: ActuationLimits = ActuationLimits()
+    loop_rate_hz: float = 250.0
+    duration_s: float = 4.0
+    latency_s: float = 0.010
+    rc_enabled: bool = True
+    clearance_margin_m: float = 0.01
+    max_slope_rad: float = math.radians(35.0)
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        if not isinstance(self.vehicle, VehicleParams):
+            raise ConfigError(f"vehicle: expected VehicleParams, got {type(self.vehicle).__name__}")
+        for ch in CHANNELS:
+            if not isinstance(getattr(self, ch), ChannelConfig):
+                raise ConfigError(f"{ch}: expected ChannelConfig, got {type(getattr(self, ch)).__name__}")
+        if not isinstance(self.limits, ActuationLimits):
+            raise ConfigError(f"limits: expected ActuationLimits, got {type(self.limits).__name__}")
+        rate = _positive("loop_rate_hz", self.loop_rate_hz)
+        set_(self, "loop_rate_hz", rate)
+        dur = _finite("duration_s", self.duration_s)
+        if dur <= 0.0:
+            raise ConfigError(f"duration_s: tf must be after t0 (duration > 0), got {dur!r}")
+        if dur * rate < 2.0:
+            raise ConfigError(f"duration_s: expected at least 2 loop periods, got {dur!r} s at {rate!r} Hz")
+        set_(self, "duration_s", dur)
+        set_(self, "latency_s", _nonneg("latency_s", self.latency_s))
+        if self.latency_s * rate > 1000:
+            raise ConfigError(f"latency_s: {self.latency_s!r} s is more than 1000 loop periods")
+        if not isinstance(self.rc_enabled, (bool, np.bool_)):
+            raise ConfigError(f"rc_enabled: expected bool, got {self.rc_enabled!r}")
+        set_(self, "rc_enabled", bool(self.rc_enabled))
+        set_(self, "clearance_margin_m", _nonneg("clearance_margin_m", self.clearance_margin_m))
+        ms = _finite("max_slope_rad", self.max_slope_rad)
+        if not 0.0 < ms < math.pi / 2:
+            raise ConfigError(f"max_slope_rad: expected in (0, pi/2), got {ms!r}")
+        set_(self, "max_slope_rad", ms)
+
+    @property
+    def dt_s(self) -> float:
+        """Loop period, s."""
+        return 1.0 / self.loop_rate_hz
+
+    def channel(self, name: str) -> ChannelConfig:
+        """The :class:`ChannelConfig` of channel ``name`` (one of :data:`CHANNELS`)."""
+        if name not in CHANNELS:
+            raise ConfigError(f"channel: expected one of {CHANNELS}, got {name!r}")
+        return getattr(self, name)
+
+
+def paper_vehicle(hover_thrust_norm: float = 0.5) -> VehicleParams:
+    """The paper's simulation airframe (Sec. IV-A): m = 1.6 kg, l = 0.28 m, I = (0.0387, 0.0351, 0.0563).
+
+    The paper gives no rotor limit, so the hover thrust (fraction of full thrust) is a parameter.
+    The rate-loop lag is the default 0.05 s.
+    """
+    return VehicleParams(mass_kg=1.6, hover_thrust_norm=hover_thrust_norm, arm_length_m=0.28,
+                         inertia_kg_m2=(0.0387, 0.0351, 0.0563))
+
+
+def default_config(vehicle: VehicleParams | None = None, **overrides) -> ControllerConfig:
+    """Proposed defaults (250 Hz, 4 s horizon, 10 ms latency) for the PX4 rate-interface models.
+
+    Tracking bandwidths (stationary closed-loop poles of the nominal channel models, hover thrust
+    0.5, tau 0.05 s): height -3.0 +- 3.0j rad/s (|p| = 4.2), roll/pitch -8.9 and -17.9 rad/s, yaw
+    -4.1 and -19.6 rad/s; the RC bandwidths are about 4x the dominant ones (pitfall 6): f = 15
+    (height), 30 (roll, pitch), 15 (yaw) rad/s. Nominal linear tracking error of the default
+    references: about 1 % of the step (height), 4 % (roll/pitch), 2 % (yaw); terminal error
+    below 0.02 % (the terminal weights s1).
+
+    Reference shapes: height over the whole horizon, ``alpha = 10 / T``; roll and pitch over
+    ``[0.45 T, 0.85 T]`` with ``alpha = 10 / (0.4 T)``, so the attitude matches the slope 0.6 s
+    before touchdown and the height is still above the touchdown height (leg clearance, pitfall 12;
+    the planner delays the height descent further if needed). Yaw turns over ``[0, 0.5 T]``.
+
+    Parameters
+    ----------
+    vehicle : VehicleParams, optional
+        Defaults to :func:`paper_vehicle`.
+    **overrides
+        Any :class:`ControllerConfig` field.
+    """
+    vehicle = paper_vehicle() if vehicle is None else vehicle
+    dur = _finite("duration_s", overrides.get("duration_s", 4.0))
+    if dur <= 0.0:
+        raise ConfigError(f"duration_s: tf must be after t0 (duration > 0), got {dur!r}")
+    height = ChannelConfig(q1=4.0, s1=50.0, r=5.0, rc_f_rad_s=15.0, ref_alpha_1_s=10.0 / dur,
+                           obs_measured=(0, 1), obs_poles_rad_s=(-20.0, -25.0), name="height")
+    att_win = 0.40 * dur
+
+    def att(name: str) -> ChannelConfig:
+        return ChannelConfig(q1=64.0, s1=400.0, r=1.0, rc_f_rad_s=30.0, ref_alpha_1_s=10.0 / att_win,
+                             ref_start_fraction=0.45, ref_end_fraction=0.85,
+                             obs_measured=(0, 1), obs_poles_rad_s=(-40.0, -50.0), name=name)
+
+    yaw = ChannelConfig(q1=16.0, s1=100.0, r=1.0, rc_f_rad_s=15.0, ref_alpha_1_s=10.0 / (0.5 * dur),
+                        ref_start_fraction=0.0, ref_end_fraction=0.5,
+                        obs_measured=(0, 1), obs_poles_rad_s=(-30.0, -40.0), name="yaw")
+    kw = dict(vehicle=vehicle, height=height, roll=att("roll"), pitch=att("pitch"), yaw=yaw)
+    kw.update(overrides)
+    return ControllerConfig(**kw)

@@ -1,0 +1,357 @@
+"""Finite-horizon LQ tracking (eqs. 12-14), discrete-time at the loop rate, with the beta sign fixed.
+
+Why discrete
+------------
+The companion applies ``u`` through a zero-order hold at the loop period ``dt`` (250 Hz), so the
+plant it controls *is* the ZOH-sampled model ``x[k+1] = Ad x[k] + Bd u[k]``. Solving the tracking
+problem for that sampled model is exact for what is flown (no Euler error in the Riccati
+integration, no step-size choice), costs one recursion step per control step, and its long-horizon
+limit is exactly ``scipy.linalg.solve_discrete_are`` (tested to 1e-8). The cost is the Riemann sum
+of (12)::
+
+    J = 1/2 e_N' S1 e_N + 1/2 sum_k (e_k' Q1 e_k + u_k' R u_k) dt,     e_k = C x_k - yhat_k
+
+i.e. ``Qd = C' Q1 C dt``, ``Rd = R dt``, ``S = C' S1 C`` (the weights keep the paper's meaning).
+
+Derivation and sign (pitfall 1)
+-------------------------------
+Let ``V_{k+1}(x) = 1/2 x' P x - beta' x + c`` (``P = P_{k+1}``, ``beta = beta_{k+1}``). Minimising
+``1/2 (x - xh_k)' Qd (x - xh_k) + 1/2 u' Rd u + V_{k+1}(Ad x + Bd u)`` over ``u`` gives::
+
+    M_k = Rd + Bd' P Bd,   K_k = M_k^{-1} Bd' P Ad,   u_k = -K_k x + M_k^{-1} Bd' beta_{k+1}
+    P_k = Qd + Ad' P Ad - Ad' P Bd K_k,                P_N = S
+    beta_k = (Ad - Bd K_k)' beta_{k+1} + Qd xh_k,       beta_N = + S xh_N
+
+with ``xh = L yhat``, ``L = C'(CC')^{-1}`` (so ``Qd xh = C' Q1 dt yhat``). This is the discrete
+twin of ``u0 = -R^{-1} B'(P x - beta)``, ``beta' = -(A - B R^{-1} B' P)' beta - Q xh``,
+``beta(tf) = +S xh(tf)``: the paper's printed signs (``+Q xh``, ``-S xh``) make the loop track
+``-yhat``. A test keeps the nominal loop following ``+yhat``.
+
+Plan layout
+-----------
+:func:`sweep` runs the recursion once per landing (or re-plan) and stores per step the gain
+``K_k`` and the feed-forward ``ff_k = M_k^{-1} Bd' beta_{k+1}`` so ``u0 = -K x + ff`` is O(1) at run
+time. Arrays have ``N + 2`` rows: row 0 is the *pre* law used before ``t0``, rows ``1..N`` the
+steps ``k = 0..N-1`` at ``t0 + k dt``, row ``N + 1`` the *post* law from ``tf`` on. Pre and post are
+the stationary (infinite-horizon) law tracking the constant end values ``yhat(t0)`` / ``yhat(tf)``:
+holding the finite-horizon gain of the last step indefinitely is not stabilising in general
+(it is a one-step terminal-weight gain), and before ``t0`` the first step's feed-forward would
+already anticipate the coming transition. :meth:`LqtPlan.index` is
+``clamp(round((t - t0)/dt) + 1, 0, N + 1)``.
+
+Speed: for the 2-state, 1-input, 1-output channels the recursion runs in plain Python floats
+(about 1 us per step); other shapes use a numpy loop (same algorithm, used as the test oracle).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from companion.controller.models import DiscreteModel, uncontrollable_modes, unobservable_modes
+from companion.errors import ConfigError, DimensionError
+
+__all__ = ["LqtPlan", "StationaryLaw", "stationary_law", "sweep", "hold_plan", "predict_outputs"]
+
+
+def _ro(a: np.ndarray) -> np.ndarray:
+    a = np.ascontiguousarray(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class StationaryLaw:
+    """Infinite-horizon LQ tracking law for a constant reference.
+
+    Attributes
+    ----------
+    p : (n, n) ndarray
+        Stabilising DARE solution for ``(Ad, Bd, Qd, Rd)``.
+    k : (p, n) ndarray
+        ``(Rd + Bd' P Bd)^{-1} Bd' P Ad``.
+    ff_per_y : (p, m) ndarray
+        Feed-forward per unit constant reference: ``ff = ff_per_y @ y_ref`` with
+        ``beta = (I - (Ad - Bd K)')^{-1} C' Q1 dt y_ref``.
+    """
+
+    p: np.ndarray
+    k: np.ndarray
+    ff_per_y: np.ndarray
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class LqtPlan:
+    """Per-step gains and feed-forward of one landing (see module docstring for the layout).
+
+    Attributes
+    ----------
+    t0_s : float
+        Start of the horizon, s (controller clock).
+    dt_s : float
+        Step, s.
+    n_steps : int
+        ``N`` (``tf = t0 + N dt``); 0 for a pure hold plan.
+    gains : (N + 2, p, n) ndarray
+    ff : (N + 2, p) ndarray
+    y_ref : (N + 2, m) ndarray
+        Reference at each row (pre: ``yhat(t0)``, steps, post: ``yhat(tf)``).
+    p_start : (n, n) ndarray
+        Riccati matrix ``P_0`` at ``t0``.
+    beta_start : (n,) ndarray
+        ``beta_0``.
+    stationary : StationaryLaw
+    """
+
+    t0_s: float
+    dt_s: float
+    n_steps: int
+    gains: np.ndarray
+    ff: np.ndarray
+    y_ref: np.ndarray
+    p_start: np.ndarray
+    beta_start: np.ndarray
+    stationary: StationaryLaw
+
+    @property
+    def tf_s(self) -> float:
+        """End of the horizon, s."""
+        return self.t0_s + self.n_steps * self.dt_s
+
+    def index(self, t_s: float) -> int:
+        """Row of ``gains``/``ff`` in force at time ``t_s`` (clamped to ``[0, N + 1]``)."""
+        i = int(round((t_s - self.t0_s) / self.dt_s)) + 1
+        return 0 if i < 0 else (self.n_steps + 1 if i > self.n_steps + 1 else i)
+
+    def control(self, t_s: float, x: np.ndarray) -> np.ndarray:
+        """``u0 = -K x + ff`` at ``t_s`` for state ``x`` (n,)."""
+        i = self.index(t_s)
+        return -self.gains[i] @ np.asarray(x, dtype=float) + self.ff[i]
+
+
+def _weights(dm: DiscreteModel, q1, s1, r) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    q1 = np.atleast_2d(np.asarray(q1, dtype=float))
+    s1 = np.atleast_2d(np.asarray(s1, dtype=float))
+    r = np.atleast_2d(np.asarray(r, dtype=float))
+    m, p = dm.m, dm.p
+    for nm, w, k in (("q1", q1, m), ("s1", s1, m), ("r", r, p)):
+        if w.shape != (k, k):
+            raise DimensionError(f"lqt.{nm}: expected shape {(k, k)} instead of {w.shape}")
+        if not np.all(np.isfinite(w)):
+            raise ConfigError(f"lqt.{nm}: expected finite entries")
+    if np.any(np.linalg.eigvalsh(0.5 * (r + r.T)) <= 0.0):
+        raise ConfigError("lqt.r: expected a positive definite matrix")
+    if np.any(np.linalg.eigvalsh(0.5 * (q1 + q1.T)) <= 0.0):
+        raise ConfigError("lqt.q1: expected a positive definite matrix")
+    if np.any(np.linalg.eigvalsh(0.5 * (s1 + s1.T)) < -1e-12 * max(1.0, float(np.abs(s1).max()))):
+        raise ConfigError("lqt.s1: expected a positive semi-definite matrix")
+    return q1, s1, r
+
+
+def _check_pair(dm: DiscreteModel) -> None:
+    bad = uncontrollable_modes(dm.ad, dm.bd)
+    if bad:
+        raise ConfigError(f"lqt: (A, B) is not controllable (modes {bad} of the discrete model)")
+    bad = unobservable_modes(dm.ad, dm.c)
+    if bad:
+        raise ConfigError(f"lqt: (A, C) is not observable (modes {bad} of the discrete model)")
+    if np.linalg.matrix_rank(dm.c) < dm.m:
+        raise ConfigError("lqt: C must have full row rank (L = C'(CC')^-1)")
+
+
+def stationary_law(dm: DiscreteModel, q1, r) -> StationaryLaw:
+    """Stationary tracking law (DARE) for the discrete model and continuous-cost weights.
+
+    Parameters
+    ----------
+    dm : DiscreteModel
+    q1 : (m, m) array_like
+        Output weight (positive definite), per second.
+    r : (p, p) array_like
+        Input weight (positive definite), per second.
+
+    Raises
+    ------
+    ConfigError
+        Uncontrollable / unobservable pair, non-definite weights.
+    """
+    _check_pair(dm)
+    q1, _, r = _weights(dm, q1, np.zeros_like(np.atleast_2d(q1)), r)
+    dt = dm.dt_s
+    c = dm.c
+    qd = c.T @ q1 @ c * dt
+    rd = r * dt
+    p = scipy.linalg.solve_discrete_are(dm.ad, dm.bd, qd, rd)
+    p = 0.5 * (p + p.T)
+    mm = rd + dm.bd.T @ p @ dm.bd
+    k = np.linalg.solve(mm, dm.bd.T @ p @ dm.ad)
+    phi = dm.ad - dm.bd @ k
+    if np.max(np.abs(np.linalg.eigvals(phi))) >= 1.0:
+        raise ConfigError("lqt: stationary closed loop is not stable (check the weights)")
+    beta_per_y = np.linalg.solve(np.eye(dm.n) - phi.T, c.T @ q1 * dt)
+    ff_per_y = np.linalg.solve(mm, dm.bd.T @ beta_per_y)
+    return StationaryLaw(_ro(p), _ro(k), _ro(ff_per_y))
+
+
+def _sweep_numpy(ad, bd, c, qd_c, rd, s, s1c, y_ref):
+    """Generic recursion. Returns gains (N, p, n), ff (N, p), P_0, beta_0."""
+    n_steps = y_ref.shape[0] - 1
+    n, p = bd.shape
+    gains = np.empty((n_steps, p, n))
+    ff = np.empty((n_steps, p))
+    pm = s.copy()
+    beta = s1c @ y_ref[-1]
+    for k in range(n_steps - 1, -1, -1):
+        pb = pm @ bd
+        mm = rd + bd.T @ pb
+        kk = np.linalg.solve(mm, pb.T @ ad)
+        ff[k] = np.linalg.solve(mm, bd.T @ beta)
+        gains[k] = kk
+        pm = qd_c @ c + ad.T @ pm @ ad - ad.T @ pb @ kk
+        pm = 0.5 * (pm + pm.T)
+        beta = (ad - bd @ kk).T @ beta + qd_c @ y_ref[k]
+    return gains, ff, pm, beta
+
+
+def _sweep_2x1(ad, bd, c, q, s, rd, y_ref):
+    """Plain-float recursion for n = 2, p = 1, m = 1 (same algebra as :func:`_sweep_numpy`)."""
+    a11, a12 = float(ad[0, 0]), float(ad[0, 1])
+    a21, a22 = float(ad[1, 0]), float(ad[1, 1])
+    b1, b2 = float(bd[0, 0]), float(bd[1, 0])
+    c1, c2 = float(c[0, 0]), float(c[0, 1])
+    qc1, qc2 = q * c1, q * c2          # C' Q1 dt
+    q11, q12, q22 = qc1 * c1, qc1 * c2, qc2 * c2
+    ys = y_ref.tolist()
+    n_steps = len(ys) - 1
+    p11, p12, p22 = s * c1 * c1, s * c1 * c2, s * c2 * c2
+    yn = ys[n_steps]
+    be1, be2 = s * c1 * yn, s * c2 * yn
+    k1s = [0.0] * n_steps
+    k2s = [0.0] * n_steps
+    ffs = [0.0] * n_steps
+    for k in range(n_steps - 1, -1, -1):
+        g1 = p11 * b1 + p12 * b2
+        g2 = p12 * b1 + p22 * b2
+        inv_m = 1.0 / (rd + b1 * g1 + b2 * g2)
+        h1 = g1 * a11 + g2 * a21
+        h2 = g1 * a12 + g2 * a22
+        k1 = h1 * inv_m
+        k2 = h2 * inv_m
+        bb = b1 * be1 + b2 * be2
+        k1s[k] = k1
+        k2s[k] = k2
+        ffs[k] = bb * inv_m
+        pa11 = p11 * a11 + p12 * a21
+        pa12 = p11 * a12 + p12 * a22
+        pa21 = p12 * a11 + p22 * a21
+        pa22 = p12 * a12 + p22 * a22
+        p11 = a11 * pa11 + a21 * pa21 - h1 * k1 + q11
+        p12 = a11 * pa12 + a21 * pa22 - h1 * k2 + q12
+        p22 = a12 * pa12 + a22 * pa22 - h2 * k2 + q22
+        yk = ys[k]
+        be1, be2 = a11 * be1 + a21 * be2 - k1 * bb + qc1 * yk, a12 * be1 + a22 * be2 - k2 * bb + qc2 * yk
+    gains = np.empty((n_steps, 1, 2))
+    gains[:, 0, 0] = k1s
+    gains[:, 0, 1] = k2s
+    ff = np.array(ffs).reshape(n_steps, 1)
+    return gains, ff, np.array([[p11, p12], [p12, p22]]), np.array([be1, be2])
+
+
+def sweep(dm: DiscreteModel, q1, s1, r, y_ref: np.ndarray, t0_s: float, *,
+          stationary: StationaryLaw | None = None, force_numpy: bool = False) -> LqtPlan:
+    """Backward sweep of the discrete LQT over a sampled reference.
+
+    Parameters
+    ----------
+    dm : DiscreteModel
+        ZOH model at the loop period.
+    q1, s1 : (m, m) array_like
+        Output and terminal weights of (12).
+    r : (p, p) array_like
+        Input weight of (12).
+    y_ref : (N + 1, m) or (N + 1,) array_like
+        ``yhat(t0 + k dt)`` for ``k = 0..N``.
+    t0_s : float
+        Time of ``y_ref[0]``, s.
+    stationary : StationaryLaw, optional
+        Precomputed :func:`stationary_law` for these weights (saves a DARE solve per re-plan).
+    force_numpy : bool
+        Use the generic numpy recursion even for 2-state SISO channels (test oracle).
+
+    Returns
+    -------
+    LqtPlan
+
+    Raises
+    ------
+    DimensionError
+        Wrong weight or reference shapes.
+    ConfigError
+        Non-definite weights, uncontrollable / unobservable pair, non-finite reference.
+    """
+    q1, s1, r = _weights(dm, q1, s1, r)
+    y_ref = np.asarray(y_ref, dtype=float)
+    if y_ref.ndim == 1:
+        y_ref = y_ref.reshape(-1, 1)
+    if y_ref.ndim != 2 or y_ref.shape[1] != dm.m or y_ref.shape[0] < 2:
+        raise DimensionError(f"lqt.y_ref: expected shape (N + 1 >= 2, {dm.m}) instead of {y_ref.shape}")
+    if not np.all(np.isfinite(y_ref)):
+        raise ConfigError("lqt.y_ref: expected finite values")
+    if not math.isfinite(t0_s):
+        raise ConfigError(f"lqt.t0_s: expected finite, got {t0_s!r}")
+    if stationary is None:
+        stationary = stationary_law(dm, q1, r)
+    dt = dm.dt_s
+    c = dm.c
+    if dm.n == 2 and dm.p == 1 and dm.m == 1 and not force_numpy:
+        gains, ff, p0, beta0 = _sweep_2x1(dm.ad, dm.bd, c, float(q1[0, 0]) * dt, float(s1[0, 0]),
+                                          float(r[0, 0]) * dt, y_ref[:, 0])
+    else:
+        gains, ff, p0, beta0 = _sweep_numpy(dm.ad, dm.bd, c, c.T @ q1 * dt, r * dt, c.T @ s1 @ c, c.T @ s1, y_ref)
+    n_steps = y_ref.shape[0] - 1
+    k_inf = stationary.k[None]
+    all_gains = np.concatenate([k_inf, gains, k_inf], axis=0)
+    all_ff = np.concatenate([(stationary.ff_per_y @ y_ref[0])[None], ff, (stationary.ff_per_y @ y_ref[-1])[None]],
+                            axis=0)
+    all_y = np.concatenate([y_ref[:1], y_ref[:-1], y_ref[-1:]], axis=0)
+    return LqtPlan(float(t0_s), dt, n_steps, _ro(all_gains), _ro(all_ff), _ro(all_y), _ro(p0), _ro(beta0),
+                   stationary)
+
+
+def hold_plan(dm: DiscreteModel, q1, r, y_hold, t0_s: float = 0.0, *,
+              stationary: StationaryLaw | None = None) -> LqtPlan:
+    """A plan with no transition: the stationary law tracking the constant ``y_hold`` (m,).
+
+    ``n_steps = 0``: both rows (pre and post) are the same law.
+    """
+    if stationary is None:
+        stationary = stationary_law(dm, q1, r)
+    y = np.atleast_1d(np.asarray(y_hold, dtype=float)).reshape(1, -1)
+    if y.shape[1] != dm.m:
+        raise DimensionError(f"lqt.y_hold: expected {dm.m} values instead of {y.shape[1]}")
+    if not np.all(np.isfinite(y)):
+        raise ConfigError("lqt.y_hold: expected finite values")
+    ff = stationary.ff_per_y @ y[0]
+    return LqtPlan(float(t0_s), dm.dt_s, 0, _ro(np.stack([stationary.k, stationary.k])), _ro(np.stack([ff, ff])),
+                   _ro(np.concatenate([y, y])), _ro(stationary.p), _ro(np.zeros(dm.n)), stationary)
+
+
+def predict_outputs(plan: LqtPlan, dm: DiscreteModel, x0: np.ndarray, t_s: float) -> np.ndarray:
+    """Nominal closed-loop prediction ``x[k+1] = Ad x + Bd u0`` from ``x0`` at ``t_s`` to ``tf``.
+
+    Before ``t0`` the state is assumed held at ``x0`` until ``t0``.
+
+    Returns
+    -------
+    (m,) ndarray
+        Predicted output at ``tf`` (at ``t_s`` itself if ``t_s >= tf``).
+    """
+    x = np.asarray(x0, dtype=float).copy()
+    i = max(plan.index(t_s), 1)  # before t0: assume the hold keeps x until t0
+    while i <= plan.n_steps:
+        x = dm.ad @ x + dm.bd @ (-plan.gains[i] @ x + plan.ff[i])
+        i += 1
+    return dm.c @ x
