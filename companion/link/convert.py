@@ -1,0 +1,70 @@
+"""Decoded MAVLink telemetry -> the typed samples of ``companion.types`` (pure functions).
+
+Each function takes any object with the message's fields as attributes: a pymavlink message, or
+``types.SimpleNamespace(**fields)`` built from MAVSDK MavlinkDirect JSON. Units follow the
+MAVLink XML; conversions are stated per function.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from companion.types import AttitudeSample, DistanceSample, ImuSample, LocalPositionSample
+
+MAV_SENSOR_ROTATION_PITCH_270 = 25   # DISTANCE_SENSOR orientation "facing down"
+MAV_AUTOPILOT_INVALID = 8
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+
+
+def quat_to_euler_zyx(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
+    """Scalar-first unit quaternion (NED -> FRD attitude) -> (roll, pitch, yaw) in rad, ZYX intrinsic.
+
+    Pitch is clamped to +-pi/2 when rounding pushes ``2(wy - zx)`` past +-1.
+    """
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    s = 2.0 * (w * y - z * x)
+    pitch = math.copysign(math.pi / 2.0, s) if abs(s) >= 1.0 else math.asin(s)
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+def attitude_from_attitude(m: Any) -> AttitudeSample:
+    """ATTITUDE (#30): time_boot_ms [ms] -> t_boot_s; angles [rad]; rates [rad/s]."""
+    return AttitudeSample(m.time_boot_ms / 1e3, m.roll, m.pitch, m.yaw,
+                          m.rollspeed, m.pitchspeed, m.yawspeed)
+
+
+def attitude_from_quaternion(m: Any) -> AttitudeSample:
+    """ATTITUDE_QUATERNION (#31): q1..q4 = w, x, y, z -> ZYX Euler; rates [rad/s]."""
+    roll, pitch, yaw = quat_to_euler_zyx(m.q1, m.q2, m.q3, m.q4)
+    return AttitudeSample(m.time_boot_ms / 1e3, roll, pitch, yaw,
+                          m.rollspeed, m.pitchspeed, m.yawspeed)
+
+
+def imu_from_highres(m: Any) -> ImuSample:
+    """HIGHRES_IMU (#105): time_usec [us] -> t_boot_s; specific force [m/s^2], gyro [rad/s], FRD."""
+    return ImuSample(m.time_usec / 1e6, (m.xacc, m.yacc, m.zacc), (m.xgyro, m.ygyro, m.zgyro))
+
+
+def local_position_from(m: Any) -> LocalPositionSample:
+    """LOCAL_POSITION_NED (#32): time_boot_ms [ms]; x, y, z [m]; vx, vy, vz [m/s]; NED."""
+    return LocalPositionSample(m.time_boot_ms / 1e3, (m.x, m.y, m.z), (m.vx, m.vy, m.vz))
+
+
+def distance_from(m: Any) -> DistanceSample | None:
+    """DISTANCE_SENSOR (#132) facing down (orientation 25) -> metres; None for other orientations.
+
+    ``current_distance`` outside ``[min_distance, max_distance]`` (all in cm) gives NaN.
+    """
+    if m.orientation != MAV_SENSOR_ROTATION_PITCH_270:
+        return None
+    lo, hi, cur = m.min_distance / 100.0, m.max_distance / 100.0, m.current_distance / 100.0
+    dist = cur if lo <= cur <= hi else math.nan
+    return DistanceSample(m.time_boot_ms / 1e3, dist, lo, hi)
+
+
+def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
+    """HEARTBEAT.custom_mode of a PX4 (main, sub) mode: main << 16 | sub << 24."""
+    return ((main_mode & 0xFF) << 16) | ((sub_mode & 0xFF) << 24)
