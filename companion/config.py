@@ -85,7 +85,9 @@ class MissionConfig:
     max_start_height_m: float = 5.0
     max_start_tilt_deg: float = 10.0
     cut_thrust: float = 0.05                   # after touchdown (<= MPC_MANTHR_MIN + 0.01 for PX4's land detector)
-    touchdown_hold_s: float = 0.3              # after tf, ramp to cut_thrust over this time
+    touchdown_hold_s: float = 0.3              # after touchdown, ramp to cut_thrust over this time
+    touchdown_detect_m: float = 0.004          # from tf on: touchdown once height <= touchdown height + this
+    touchdown_timeout_s: float = 0.5           # ... or this long after tf, whichever comes first
     disarm_timeout_s: float = 6.0              # wait this long for PX4's auto-disarm, then disarm explicitly
     takeoff_height_m: float = 1.0              # full mission: climb to this height above the landing point
     offboard_ack_timeout_s: float = 2.0
@@ -101,6 +103,8 @@ class MissionConfig:
         _check_range("mission", self, "max_start_tilt_deg", 0.5, 45.0)
         _check_range("mission", self, "cut_thrust", 0.0, 0.2)
         _check_range("mission", self, "touchdown_hold_s", 0.0, 5.0)
+        _check_range("mission", self, "touchdown_detect_m", 0.0, 0.2)
+        _check_range("mission", self, "touchdown_timeout_s", 0.0, 5.0)
         _check_range("mission", self, "disarm_timeout_s", 0.5, 60.0)
         _check_range("mission", self, "takeoff_height_m", 0.3, 20.0)
         _check_range("mission", self, "offboard_ack_timeout_s", 0.1, 10.0)

@@ -85,9 +85,14 @@ class FlightCore:
             est = self.estimator.estimate()
             if est is None:
                 raise RuntimeError("land requested before the first estimate")
+            try:
+                plan = self.controller.plan(est, t_s)
+            except (ValueError, ArithmeticError) as exc:   # PlanError is a ValueError
+                self.fault = f"landing plan failed: {exc}"
+                self.phase = Phase.ABORTED
+                return
             self.t0_s = t_s
-            self.tf_s = t_s + self.cfg.mission.landing_duration_s
-            self.controller.plan(est, t_s)
+            self.tf_s = float(getattr(plan, "tf_s", t_s + self.cfg.mission.landing_duration_s))
             self.phase = Phase.LANDING
         elif name == "abort":
             self.fault = self.fault or str(args.get("reason", "abort"))
@@ -107,7 +112,11 @@ class FlightCore:
             self.fault = fault
             self.phase = Phase.ABORTED
             return TickResult(None, self.phase, est, {}, fault)
-        if self.phase == Phase.LANDING and self.tf_s is not None and t_s >= self.tf_s:
+        if self.phase == Phase.LANDING and self.tf_s is not None and t_s >= self.tf_s and (
+                est.height_m - self.controller.touchdown_height_m <= self.cfg.mission.touchdown_detect_m
+                or t_s >= self.tf_s + self.cfg.mission.touchdown_timeout_s):
+            # touchdown: at or after tf, once the gear is down (or the wait is over), cut thrust so
+            # PX4's land detector fires (thrust <= MPC_MANTHR_MIN + 0.01)
             self.phase = Phase.CUT
             self.cut_start_s = t_s
             self.cut_from_thrust = self.last_setpoint.thrust_norm if self.last_setpoint else 0.0

@@ -14,14 +14,14 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
 from companion.clock import ManualClock, settle
 from companion.config import AppConfig
 from companion.core import Phase, TickResult
-from companion.mission import Mission, MissionResult
+from companion.mission import Mission, MissionResult, Outcome
 from companion.recording.base import NullRecorder, Recorder
 
 
@@ -48,7 +48,17 @@ class DemoResult:
     trace: dict[str, np.ndarray] = field(default_factory=dict)
 
 
-def build_sim(opts: DemoOptions):
+TRACE_KEYS = ("t", "phase", "height", "roll", "pitch", "ref_height", "ref_roll", "ref_pitch",
+              "north", "east", "thrust", "height_est", "roll_est")
+
+
+def stream_rates(cfg: AppConfig) -> dict[int, float]:
+    """MAVLink message id -> rate the companion asks for (SET_MESSAGE_INTERVAL)."""
+    return {30: cfg.link.attitude_hz, 31: 0.0, 105: cfg.link.imu_hz, 32: cfg.link.position_hz,
+            132: cfg.link.distance_hz, 245: 5.0}
+
+
+def build_sim(opts: DemoOptions, param_overrides: dict[str, float] | None = None):
     from sitl.plant import PlantConfig
     from sitl.sim import SimConfig, Simulation
     from sitl.vehicle import mismatch_paper, paper_vehicle
@@ -67,7 +77,8 @@ def build_sim(opts: DemoOptions):
         if "sensor_noise" in names:
             kw["sensor_noise"] = False
     plant_cfg = PlantConfig(**{k: v for k, v in kw.items() if k in names})
-    return Simulation(SimConfig(plant=plant_cfg, seed=opts.seed, latency_ms=opts.latency_ms))
+    return Simulation(SimConfig(plant=plant_cfg, seed=opts.seed, latency_ms=opts.latency_ms,
+                                param_overrides=dict(param_overrides or {})))
 
 
 def _truth_height(sim) -> float:
@@ -83,74 +94,109 @@ def _truth_euler(sim) -> tuple[float, float, float]:
     return roll, pitch, yaw
 
 
-async def run_lockstep(cfg: AppConfig, opts: DemoOptions, recorder: Recorder | None = None,
-                       sim=None) -> DemoResult:
-    from companion.link.pymavlink_link import PymavlinkLink
-    from companion.link.transport import MemoryTransport
+ByteFilter = Callable[[bytes, float], "bytes | None"]
 
-    sim = sim if sim is not None else build_sim(opts)
-    clock = ManualClock(0)
-    transport = MemoryTransport(sim.write)
-    sim.set_receiver(transport.feed)
-    link = PymavlinkLink(transport, clock=clock, sysid=cfg.link.sysid, compid=cfg.link.compid)
-    rec = recorder or NullRecorder()
-    mission = Mission(cfg, link, clock, recorder=rec, rc_enabled=opts.rc)
-    trace: dict[str, list[float]] = {k: [] for k in (
-        "t", "phase", "height", "roll", "pitch", "ref_height", "ref_roll", "ref_pitch",
-        "north", "east", "thrust", "height_est", "roll_est")}
 
-    def on_tick(res: TickResult, t_ns: int) -> None:
+class LockstepRun:
+    """One companion mission against an in-process :class:`sitl.sim.Simulation`, in lockstep.
+
+    Fault-injection hooks for tests: ``uplink_filter`` / ``downlink_filter`` see every chunk
+    (companion -> autopilot / autopilot -> companion) with the simulated time and return the bytes
+    to deliver (possibly altered) or None to drop them; ``on_step(run)`` is called after every
+    physics step.
+    """
+
+    def __init__(self, cfg: AppConfig, opts: DemoOptions, recorder: Recorder | None = None, *,
+                 sim=None, param_overrides: dict[str, float] | None = None,
+                 uplink_filter: ByteFilter | None = None, downlink_filter: ByteFilter | None = None,
+                 on_step: Callable[["LockstepRun"], None] | None = None) -> None:
+        from companion.link.pymavlink_link import PymavlinkLink
+        from companion.link.transport import MemoryTransport
+
+        self.cfg, self.opts = cfg, opts
+        self.sim = sim if sim is not None else build_sim(opts, param_overrides)
+        self.clock = ManualClock(0)
+        self.uplink_filter, self.downlink_filter, self.on_step = uplink_filter, downlink_filter, on_step
+        write = self.sim.write if uplink_filter is None else self._uplink
+        self.transport = MemoryTransport(write)
+        self.sim.set_receiver(self.transport.feed if downlink_filter is None else self._downlink)
+        self.link = PymavlinkLink(self.transport, clock=self.clock, sysid=cfg.link.sysid,
+                                  compid=cfg.link.compid, stream_rates=stream_rates(cfg))
+        self.rec = recorder or NullRecorder()
+        self.mission = Mission(cfg, self.link, self.clock, recorder=self.rec, rc_enabled=opts.rc)
+        self.trace: dict[str, list[float]] = {k: [] for k in TRACE_KEYS}
+        self.mission.on_tick = self._on_tick
+        self.sim_ns = 0
+
+    def _uplink(self, data: bytes) -> None:
+        out = self.uplink_filter(data, self.sim_ns * 1e-9)  # type: ignore[misc]
+        if out:
+            self.sim.write(out)
+
+    def _downlink(self, data: bytes) -> None:
+        out = self.downlink_filter(data, self.sim_ns * 1e-9)  # type: ignore[misc]
+        if out:
+            self.transport.feed(out)
+
+    def _on_tick(self, res: TickResult, t_ns: int) -> None:
         if res.setpoint is None:
             return
+        sim, tr, d = self.sim, self.trace, res.diag
         r, p, _ = _truth_euler(sim)
-        d = res.diag
-        trace["t"].append(t_ns * 1e-9)
-        trace["phase"].append({Phase.HOLD: 0, Phase.LANDING: 1, Phase.CUT: 2}.get(res.phase, -1))
-        trace["height"].append(_truth_height(sim))
-        trace["roll"].append(r)
-        trace["pitch"].append(p)
-        trace["ref_height"].append(float(d.get("y_ref_height", math.nan)))
-        trace["ref_roll"].append(float(d.get("y_ref_roll", math.nan)))
-        trace["ref_pitch"].append(float(d.get("y_ref_pitch", math.nan)))
+        tr["t"].append(t_ns * 1e-9)
+        tr["phase"].append({Phase.HOLD: 0, Phase.LANDING: 1, Phase.CUT: 2}.get(res.phase, -1))
+        tr["height"].append(_truth_height(sim))
+        tr["roll"].append(r)
+        tr["pitch"].append(p)
+        tr["ref_height"].append(float(d.get("y_ref_height", math.nan)))
+        tr["ref_roll"].append(float(d.get("y_ref_roll", math.nan)))
+        tr["ref_pitch"].append(float(d.get("y_ref_pitch", math.nan)))
         pos = sim.plant.state.pos_ned_m
-        trace["north"].append(float(pos[0]))
-        trace["east"].append(float(pos[1]))
-        trace["thrust"].append(res.setpoint.thrust_norm)
-        trace["height_est"].append(res.estimate.height_m if res.estimate else math.nan)
-        trace["roll_est"].append(res.estimate.roll_rad if res.estimate else math.nan)
+        tr["north"].append(float(pos[0]))
+        tr["east"].append(float(pos[1]))
+        tr["thrust"].append(res.setpoint.thrust_norm)
+        tr["height_est"].append(res.estimate.height_m if res.estimate else math.nan)
+        tr["roll_est"].append(res.estimate.roll_rad if res.estimate else math.nan)
 
-    mission.on_tick = on_tick
-    wall0 = time.perf_counter()
-    task = asyncio.create_task(mission.run(takeover=True), name="mission")
-    step_ns = int(round(sim.cfg.physics_dt_s * 1e9)) if hasattr(sim, "cfg") else 1_000_000
-    sim_ns = 0
-    max_ns = int(opts.max_sim_s * 1e9)
-    await settle()
-    while not task.done():
-        nd = clock.next_deadline_ns()
-        target = nd if nd is not None else sim_ns + step_ns
-        target = min(target, max_ns)
-        while sim_ns < target:
-            sim.step()
-            sim_ns += step_ns
-        clock.advance_to(sim_ns)
+    async def run(self) -> DemoResult:
+        sim, clock = self.sim, self.clock
+        wall0 = time.perf_counter()
+        task = asyncio.create_task(self.mission.run(takeover=True), name="mission")
+        step_ns = int(round(sim.cfg.physics_dt_s * 1e9))
+        max_ns = int(self.opts.max_sim_s * 1e9)
         await settle()
-        if sim_ns >= max_ns:
-            task.cancel()
-            break
-    try:
-        mres = await task
-    except asyncio.CancelledError:
-        from companion.mission import Outcome
-        mres = MissionResult(Outcome.ABORTED, reason=f"simulation time limit {opts.max_sim_s} s reached")
-    await link.close()
-    wall = time.perf_counter() - wall0
-    truth = sim.result()
-    tr = {k: np.asarray(v, dtype=float) for k, v in trace.items()}
-    metrics = compute_metrics(mres, truth, tr, sim_ns * 1e-9, wall)
-    rec.log("/result", clock.now_ns(), {k: v for k, v in metrics.items()
-                                         if isinstance(v, (int, float, bool, str)) or v is None})
-    return DemoResult(mres, truth, metrics, tr)
+        while not task.done():
+            nd = clock.next_deadline_ns()
+            target = min(nd if nd is not None else self.sim_ns + step_ns, max_ns)
+            while self.sim_ns < target:
+                sim.step()
+                self.sim_ns += step_ns
+                clock.advance_to(self.sim_ns)   # receive stamps on the simulated clock
+                if self.on_step is not None:
+                    self.on_step(self)
+            await settle()
+            if self.sim_ns >= max_ns:
+                task.cancel()
+                break
+        try:
+            mres = await task
+        except asyncio.CancelledError:
+            mres = MissionResult(Outcome.ABORTED,
+                                 reason=f"simulation time limit {self.opts.max_sim_s} s reached")
+        await self.link.close()
+        wall = time.perf_counter() - wall0
+        truth = sim.result()
+        tr = {k: np.asarray(v, dtype=float) for k, v in self.trace.items()}
+        metrics = compute_metrics(mres, truth, tr, self.sim_ns * 1e-9, wall)
+        self.rec.log("/result", clock.now_ns(), {k: v for k, v in metrics.items()
+                                                  if isinstance(v, (int, float, bool, str)) or v is None})
+        return DemoResult(mres, truth, metrics, tr)
+
+
+async def run_lockstep(cfg: AppConfig, opts: DemoOptions, recorder: Recorder | None = None,
+                       **kw: Any) -> DemoResult:
+    """Run one lockstep landing (see :class:`LockstepRun` for the keyword hooks)."""
+    return await LockstepRun(cfg, opts, recorder, **kw).run()
 
 
 def compute_metrics(mres: MissionResult, truth: dict[str, Any], tr: dict[str, np.ndarray],

@@ -224,8 +224,11 @@ class Mission:
         await self._watch(cfg.mission.settle_s)
         self._command("land")
         self._set_state("landing", t0_s=self.core.t0_s, tf_s=self.core.tf_s)
+        if self.core.phase is Phase.ABORTED:
+            raise FailsafeError(self.core.fault or "landing plan failed")
         await self._wait_for(lambda: self.core.phase is Phase.CUT,
-                             cfg.mission.landing_duration_s + 1.0, "touchdown", poll_s=0.01)
+                             cfg.mission.landing_duration_s + cfg.mission.touchdown_timeout_s + 1.0,
+                             "touchdown", poll_s=0.01)
         self._set_state("touchdown")
         await self._wait_disarm()
         self._set_state("disarmed")

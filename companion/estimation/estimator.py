@@ -13,6 +13,12 @@ position at its full rate:
     height = (c - n·p) / (n·e_down)           (vertical CoM-to-plane distance, metres)
     vz_up  = -(n·v) / (n·e_down)              (d(height)/dt, positive up)
 
+The EKF's position and velocity arrive noisy; the height and its rate are therefore the state of a
+two-state Kalman filter ``(height, d height/dt)`` on PX4's clock, predicted with the IMU's
+acceleration projected on the slope geometry (``ḧ = -(n·a_ned)/(n·e_down)``, ``a_ned = R f + g``)
+and corrected with the height and rate computed from each LOCAL_POSITION_NED sample. Without IMU
+samples it runs as a constant-velocity filter with a larger process noise.
+
 Rejection rules (counted per reason in :attr:`Estimator.rejected`, never propagated): a sample with
 a non-finite field, a sample whose PX4 timestamp is not newer than the last accepted one of its
 kind (duplicate or late/out of order), a rangefinder sample out of its [min, max] range.
@@ -61,6 +67,10 @@ class EstimatorConfig:
     max_attitude_age_s: float = 0.05  # staleness limits on PX4's clock, relative to the newest sample
     max_position_age_s: float = 0.2
     max_range_age_s: float = 1.0
+    kf_accel_std_m_s2: float = 0.5    # process noise: unmodelled vertical acceleration (with IMU)
+    kf_accel_std_no_imu_m_s2: float = 3.0
+    kf_height_std_m: float = 0.01     # measurement noise of the height from LOCAL_POSITION_NED
+    kf_vel_std_m_s: float = 0.03      # ... and of its rate
 
     def __post_init__(self) -> None:
         from companion.errors import ConfigError
@@ -68,7 +78,8 @@ class EstimatorConfig:
             v = getattr(self, name)
             if not math.isfinite(v) or abs(v) > math.radians(45):
                 raise ConfigError(f"estimator.{name} = {v!r}: expected a finite angle within ±45°")
-        for name in ("plane_tau_s", "max_attitude_age_s", "max_position_age_s", "max_range_age_s"):
+        for name in ("plane_tau_s", "max_attitude_age_s", "max_position_age_s", "max_range_age_s",
+                     "kf_accel_std_m_s2", "kf_accel_std_no_imu_m_s2", "kf_height_std_m", "kf_vel_std_m_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"estimator.{name} = {v!r}: expected a finite value > 0")
@@ -90,6 +101,12 @@ class Estimator:
     rejected: Counter = field(default_factory=Counter)
     accepted: Counter = field(default_factory=Counter)
     _n: tuple[float, float, float] = (0.0, 0.0, -1.0)
+    # Kalman filter of (height, rate): state, covariance (p11, p12, p22), time on PX4's clock
+    kf_h: float = math.nan
+    kf_v: float = math.nan
+    kf_p: tuple[float, float, float] = (1.0, 0.0, 1.0)
+    kf_t: float | None = None
+    acc_up: float | None = None
 
     def __post_init__(self) -> None:
         self.set_slope(self.cfg.slope_roll_rad, self.cfg.slope_pitch_rad)
@@ -121,6 +138,7 @@ class Estimator:
             if self.pos is not None and s.t_boot_s <= self.pos.t_boot_s:
                 return self._reject("position_not_newer")
             self.pos = s
+            self._kf_position(s)
         elif isinstance(s, DistanceSample):
             if not (math.isfinite(s.t_boot_s) and math.isfinite(s.distance_m)):
                 return self._reject("range_invalid")
@@ -137,6 +155,7 @@ class Estimator:
             if self.imu is not None and s.t_boot_s <= self.imu.t_boot_s:
                 return self._reject("imu_not_newer")
             self.imu = s
+            self._imu_accel(s)
         else:
             return False
         self.accepted[type(s).__name__] += 1
@@ -154,14 +173,67 @@ class Estimator:
         c_meas = n[0] * h[0] + n[1] * h[1] + n[2] * h[2]
         if self.plane_c is None:
             self.plane_c = c_meas
+            self._kf_position(self.pos)   # start the height filter from the position we have
         else:
             dt = 0.1 if prev_t is None else s.t_boot_s - prev_t
             a = min(1.0, dt / self.cfg.plane_tau_s)
             self.plane_c += a * (c_meas - self.plane_c)
 
+    # ------------------------------------------------------------ height filter
+    def _imu_accel(self, s: ImuSample) -> None:
+        if self.att is None:
+            return
+        R = euler_to_dcm(self.att.roll_rad, self.att.pitch_rad, self.att.yaw_rad)
+        f = s.acc_frd_m_s2
+        a = [R[i][0] * f[0] + R[i][1] * f[1] + R[i][2] * f[2] for i in range(3)]
+        a[2] += 9.80665
+        n = self._n
+        self.acc_up = -(n[0] * a[0] + n[1] * a[1] + n[2] * a[2]) / n[2]
+
+    def _kf_position(self, s: LocalPositionSample) -> None:
+        if self.plane_c is None:
+            return
+        n = self._n
+        p, v = s.pos_ned_m, s.vel_ned_m_s
+        h_meas = (self.plane_c - (n[0] * p[0] + n[1] * p[1] + n[2] * p[2])) / n[2]
+        v_meas = -(n[0] * v[0] + n[1] * v[1] + n[2] * v[2]) / n[2]
+        cfg = self.cfg
+        if self.kf_t is None or not math.isfinite(self.kf_h):
+            self.kf_h, self.kf_v, self.kf_t = h_meas, v_meas, s.t_boot_s
+            self.kf_p = (cfg.kf_height_std_m ** 2, 0.0, cfg.kf_vel_std_m_s ** 2)
+            return
+        dt = s.t_boot_s - self.kf_t
+        if dt > 0:
+            a = self.acc_up if self.acc_up is not None else 0.0
+            qa = (cfg.kf_accel_std_m_s2 if self.acc_up is not None else cfg.kf_accel_std_no_imu_m_s2) ** 2
+            h = self.kf_h + self.kf_v * dt + 0.5 * a * dt * dt
+            vv = self.kf_v + a * dt
+            p11, p12, p22 = self.kf_p
+            p11, p12, p22 = (p11 + 2 * dt * p12 + dt * dt * p22 + qa * dt ** 4 / 4,
+                             p12 + dt * p22 + qa * dt ** 3 / 2,
+                             p22 + qa * dt * dt)
+            self.kf_h, self.kf_v, self.kf_t = h, vv, s.t_boot_s
+        else:
+            p11, p12, p22 = self.kf_p
+        # sequential scalar updates: height, then rate
+        r = cfg.kf_height_std_m ** 2
+        k1, k2 = p11 / (p11 + r), p12 / (p11 + r)
+        e = h_meas - self.kf_h
+        self.kf_h += k1 * e
+        self.kf_v += k2 * e
+        p11, p12, p22 = (1 - k1) * p11, (1 - k1) * p12, p22 - k2 * p12
+        r = cfg.kf_vel_std_m_s ** 2
+        k1, k2 = p12 / (p22 + r), p22 / (p22 + r)
+        e = v_meas - self.kf_v
+        self.kf_h += k1 * e
+        self.kf_v += k2 * e
+        p11, p12, p22 = p11 - k1 * p12, (1 - k2) * p12, (1 - k2) * p22
+        self.kf_p = (p11, p12, p22)
+
     # ----------------------------------------------------------------- outputs
     def ready(self) -> bool:
-        return self.att is not None and self.pos is not None and self.plane_c is not None
+        return (self.att is not None and self.pos is not None and self.plane_c is not None
+                and math.isfinite(self.kf_h))
 
     def freshness_fault(self) -> str | None:
         """Name of the first stale input (on PX4's clock, relative to the newest sample), or None."""
@@ -187,8 +259,9 @@ class Estimator:
         pn = n[0] * p.pos_ned_m[0] + n[1] * p.pos_ned_m[1] + n[2] * p.pos_ned_m[2]
         nv = n[0] * p.vel_ned_m_s[0] + n[1] * p.vel_ned_m_s[1] + n[2] * p.vel_ned_m_s[2]
         # CoM + t e_down lies on the plane: n·p + t nd = c  ->  t = (c - n·p)/nd  (t > 0 above it)
-        height = (self.plane_c - pn) / nd
-        vz_up = -nv / nd
+        # the filter runs on LOCAL_POSITION_NED times; the plane offset may have moved since
+        height = self.kf_h
+        vz_up = self.kf_v
         lp = self.landing_point_ne or (0.0, 0.0)
         return StateEstimate(
             t_boot_s=max(a.t_boot_s, p.t_boot_s),

@@ -24,21 +24,23 @@ def test_estimator_height_matches_geometry_on_a_slope(slope_deg, roll_deg, pitch
     mount = (0.02, -0.01, 0.05)
     est = Estimator(EstimatorConfig(slope_roll_rad=sr, rangefinder_pos_frd_m=mount, plane_tau_s=0.05,
                                     landing_point_ned_m=(0.0, 0.0)))
-    pos = np.array([0.3, -0.2, -1.6])
+    p0 = np.array([0.3, -0.2, -1.6])
+    v = np.array([0.0, 0.0, 0.1])        # sinking at 0.1 m/s, consistent position and velocity
     r, p, y = math.radians(roll_deg), math.radians(pitch_deg), 0.1
     R = np.array(euler_to_dcm(r, p, y))
-    for k in range(20):
-        t = 0.1 * (k + 1)
+    for k in range(100):
+        t = 0.02 * (k + 1)
+        pos = p0 + v * t
         est.update(AttitudeSample(t, r, p, y, 0.0, 0.0, 0.0))
-        est.update(LocalPositionSample(t, tuple(pos), (0.0, 0.0, 0.1)))
+        est.update(LocalPositionSample(t, tuple(pos), tuple(v)))
         est.update(DistanceSample(t, float(_range_to_plane(pos, R, mount, n, c)), 0.02, 8.0))
     e = est.estimate()
-    # truth: vertical distance from the CoM to the plane
+    # truth: vertical distance from the CoM to the plane (exact inputs: the filter has converged;
+    # the plane-offset low-pass only sees the rangefinder geometry, which is exact here)
     t_true = (c - n @ pos) / n[2]
-    assert e.height_m == pytest.approx(t_true, abs=1e-9)
-    v = np.array([0.0, 0.0, 0.1])
-    assert e.vz_up_m_s == pytest.approx(-(n @ v) / n[2], rel=1e-12)
-    assert e.vz_up_m_s == pytest.approx(-0.1, rel=1e-12)  # sinking at 0.1 m/s: vertical rate is -0.1 on any plane
+    assert e.height_m == pytest.approx(t_true, abs=1e-6)
+    assert e.vz_up_m_s == pytest.approx(-(n @ v) / n[2], rel=1e-6)
+    assert e.vz_up_m_s == pytest.approx(-0.1, rel=1e-6)  # sinking at 0.1 m/s: vertical rate is -0.1 on any plane
     assert e.valid
 
 

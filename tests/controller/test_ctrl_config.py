@@ -115,7 +115,7 @@ def test_controller_checks_against_models() -> None:
 def test_default_config_is_valid_and_frozen() -> None:
     cfg = default_config()
     assert cfg.dt_s == pytest.approx(0.004)
-    assert cfg.roll.q1 == ((64.0,),)
+    assert cfg.roll.q1 == ((128.0,),)
     assert cfg.vehicle == paper_vehicle()
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.duration_s = 3.0  # type: ignore[misc]

@@ -40,7 +40,13 @@ def test_closed_loop_lands_on_slope_and_rc_removes_hover_thrust_error(roll_deg: 
     s = slope_deg(roll_deg)
     errs = {}
     for rc_on in (True, False):
-        ctrl = Controller(config(rc_enabled=rc_on), s, gear())
+        base = config(rc_enabled=rc_on)
+        # this test is about the RC, not the reference shape: it pins the slower attitude window
+        # [0.45 T, 0.85 T] it was written with (the default flare is later and faster)
+        att = {ch: dataclasses.replace(getattr(base, ch), ref_start_fraction=0.45, ref_end_fraction=0.85,
+                                       ref_alpha_1_s=10.0 / (0.4 * base.duration_s), q1=64.0)
+               for ch in ("roll", "pitch")}
+        ctrl = Controller(dataclasses.replace(base, **att), s, gear())
         plant = QuadPlant(hover_true=0.55)
         plan, diags, sps = _fly(ctrl, plant)
         d = diags[-1]
