@@ -1,0 +1,182 @@
+"""sitl: a PX4-like quadrotor SITL (plant + autopilot) on PX4 SITL's UDP ports.
+
+The Onboard/API link sends from UDP 14580 to 127.0.0.1:14540 (MAVSDK ``udpin://0.0.0.0:14540``,
+pymavlink ``udpin:0.0.0.0:14540``), the GCS link from 18570 to 127.0.0.1:14550; both answer whoever
+talks to them. Runs until SIGINT/SIGTERM (a second SIGINT forces) or --duration sim seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import math
+import os
+import signal
+import sys
+from typing import Any
+
+__all__ = ["main", "build_parser", "write_result"]
+
+log = logging.getLogger("sitl")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="sitl", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    g = ap.add_argument_group("scenario")
+    g.add_argument("--slope-roll-deg", type=float, default=0.0, help="slope roll angle (deg)")
+    g.add_argument("--slope-pitch-deg", type=float, default=0.0, help="slope pitch angle (deg)")
+    g.add_argument("--height", type=float, default=1.0,
+                   help="start height of the CoM above the surface for --start hover (m)")
+    g.add_argument("--start", choices=("ground", "hover", "slope"), default="hover",
+                   help="hover: armed in Hold above the landing point; ground: disarmed next to it")
+    g.add_argument("--seed", type=int, default=0, help="random seed (disturbances, sensor noise)")
+    g.add_argument("--mismatch", choices=("none", "paper"), default="none",
+                   help="true plant differs from the nominal one as in the paper")
+    g.add_argument("--wind", type=float, default=0.0, help="steady wind, north component (m/s)")
+    g.add_argument("--wind-east", type=float, default=0.0, help="steady wind, east component (m/s)")
+    g.add_argument("--gust", type=float, default=0.0, help="gust std per axis (m/s)")
+    g.add_argument("--latency-ms", type=float, default=0.0,
+                   help="companion -> autopilot link latency (ms)")
+    g.add_argument("--params", metavar="FILE", help="QGC/PX4 .params file to load at start")
+    g.add_argument("--param", metavar="NAME=VALUE", action="append", default=[],
+                   help="set one parameter (repeatable; applied after --params)")
+    r = ap.add_argument_group("run")
+    r.add_argument("--speed", type=float, default=1.0, help="sim seconds per wall second")
+    r.add_argument("--duration", type=float, default=None, help="stop after this many sim seconds")
+    r.add_argument("--result", metavar="FILE",
+                   help="JSON result (landing + mode/arm state), written at the first touchdown "
+                        "and again on exit")
+    r.add_argument("--log-level", default="INFO",
+                   choices=("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"))
+    n = ap.add_argument_group("network")
+    n.add_argument("--instance", type=int, default=0, help="PX4 SITL instance: adds i to all ports")
+    n.add_argument("--bind", default="127.0.0.1", help="local address to bind")
+    n.add_argument("--remote-host", default="127.0.0.1", help="initial peer host")
+    n.add_argument("--offboard-port", type=int, default=14540, help="remote port of the API link")
+    n.add_argument("--offboard-local-port", type=int, default=14580, help="local port of the API link")
+    n.add_argument("--gcs-port", type=int, default=14550, help="remote port of the GCS link")
+    n.add_argument("--gcs-local-port", type=int, default=18570, help="local port of the GCS link")
+    n.add_argument("--no-gcs", action="store_true", help="no GCS link")
+    return ap
+
+
+def _parse_param(text: str) -> tuple[str, int | float]:
+    name, sep, value = text.partition("=")
+    if not sep or not name:
+        raise ValueError(f"--param: expected NAME=VALUE, got {text!r}")
+    try:
+        return name.strip(), int(value)
+    except ValueError:
+        return name.strip(), float(value)
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if hasattr(x, "item") and callable(x.item):  # numpy scalar
+        return _jsonable(x.item())
+    return x
+
+
+def write_result(path: str, sim) -> None:
+    """Write ``sim.result()`` as JSON (NaN -> null), atomically (temp file + rename)."""
+    data = _jsonable(sim.result())
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w", encoding="utf-8") as fh:
+        json.dump(data, fh, indent=2, sort_keys=True)
+        fh.write("\n")
+    os.replace(tmp, path)
+
+
+def _make_sim(args):
+    from sitl.plant import PlantConfig
+    from sitl.sim import SimConfig, Simulation
+    from sitl.vehicle import mismatch_paper, paper_vehicle
+
+    nominal = paper_vehicle()
+    pc = PlantConfig(nominal=nominal, true=mismatch_paper(nominal) if args.mismatch == "paper" else None,
+                     slope_roll_deg=args.slope_roll_deg, slope_pitch_deg=args.slope_pitch_deg,
+                     start=args.start, start_height_m=args.height,
+                     wind_ned_m_s=(args.wind, args.wind_east, 0.0), gust_std_m_s=args.gust)
+    overrides = dict(_parse_param(p) for p in args.param)
+    return Simulation(SimConfig(plant=pc, seed=args.seed, latency_ms=args.latency_ms,
+                                params_file=args.params, param_overrides=overrides))
+
+
+async def _serve(sim, args) -> None:
+    from sitl.udp import LinkSpec, UdpServer
+
+    i = args.instance
+    links = [LinkSpec("default", args.offboard_local_port + i, args.offboard_port + i, "onboard")]
+    if not args.no_gcs:
+        links.append(LinkSpec("gcs", args.gcs_local_port + i, args.gcs_port + i, "normal"))
+    server = UdpServer(sim, links, bind_host=args.bind, remote_host=args.remote_host,
+                       speed=args.speed)
+    loop = asyncio.get_running_loop()
+    main_task = asyncio.current_task()
+    signals_seen = 0
+
+    def on_signal(signame: str) -> None:
+        nonlocal signals_seen
+        signals_seen += 1
+        if signals_seen == 1:
+            log.info("%s: stopping", signame)
+            server.stop()
+        elif main_task is not None:
+            log.warning("%s again: forcing exit", signame)
+            main_task.cancel()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, on_signal, sig.name)
+        except (NotImplementedError, RuntimeError):  # not the main thread / platform
+            pass
+    try:
+        async with server:
+            log.info("sitl running (speed %.3g, start %s)", args.speed, args.start)
+            await server.run(duration_s=args.duration)
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                loop.remove_signal_handler(sig)
+            except (NotImplementedError, RuntimeError, ValueError):
+                pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=getattr(logging, args.log_level),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        sim = _make_sim(args)
+    except (ValueError, OSError) as exc:
+        print(f"sitl: {exc}", file=sys.stderr)
+        return 2
+    if args.result:
+        sim.on_touchdown(lambda s: write_result(args.result, s))
+    code = 0
+    try:
+        asyncio.run(_serve(sim, args))
+    except OSError as exc:
+        print(f"sitl: cannot open the UDP links: {exc}", file=sys.stderr)
+        code = 1
+    except (KeyboardInterrupt, asyncio.CancelledError):
+        code = 130
+    finally:
+        if args.result:
+            try:
+                write_result(args.result, sim)
+            except OSError as exc:
+                print(f"sitl: cannot write {args.result}: {exc}", file=sys.stderr)
+                code = code or 1
+    res = sim.result()
+    print(f"sitl: t={sim.t_s:.2f} s mode={res['mode']} armed={res['armed']} "
+          f"landed_state={res['landed_state_name']} landed_ok={res['landed_ok']}")
+    return code
