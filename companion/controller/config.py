@@ -459,7 +459,10 @@ def default_config(vehicle: VehicleParams | None = None, **overrides) -> Control
                              ref_start_fraction=0.75, ref_end_fraction=0.95,
                              obs_measured=(0, 1), obs_poles_rad_s=(-40.0, -50.0), name=name)
 
-    yaw = ChannelConfig(q1=16.0, s1=100.0, r=1.0, rc_f_rad_s=15.0, ref_alpha_1_s=10.0 / (0.5 * dur),
+    # Yaw RC at f = 6 rad/s: with f = 15 the yaw loop oscillated with growing amplitude on the SITL
+    # (PX4's yaw rate loop is slower, tau ~ 0.16 s, and second order with ~20 % overshoot, which
+    # the first-order model misses); at 6 it is steady (lockstep demo, 10 ms latency).
+    yaw = ChannelConfig(q1=16.0, s1=100.0, r=1.0, rc_f_rad_s=6.0, ref_alpha_1_s=10.0 / (0.5 * dur),
                         ref_start_fraction=0.0, ref_end_fraction=0.5,
                         obs_measured=(0, 1), obs_poles_rad_s=(-30.0, -40.0), name="yaw")
     kw = dict(vehicle=vehicle, height=height, roll=att("roll"), pitch=att("pitch"), yaw=yaw)
