@@ -96,6 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
     pa.add_argument("--connect", metavar="URL", required=True)
     pa.add_argument("--backend", choices=["pymavlink", "mavsdk"], default="pymavlink")
 
+    cp = sub.add_parser("campaign", help="Monte Carlo landing campaign on the lockstep SITL", add_help=False)
+    cp.add_argument("rest", nargs=argparse.REMAINDER)
+
     cf = sub.add_parser("config", help="configuration helpers")
     cf.add_argument("--print-default", action="store_true", help="print the default configuration as TOML")
     cf.add_argument("--check", metavar="FILE", help="validate a configuration file")
@@ -287,6 +290,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "report":
             from companion.recording.replay import main_report
             return main_report(sys.argv[2:] if argv is None else argv[1:])
+        if args.cmd == "campaign":
+            from companion.campaign import main_campaign
+            return main_campaign(args.rest)
         if args.cmd == "params":
             return asyncio.run(_params(args))
         if args.cmd == "config":
