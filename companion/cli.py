@@ -109,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
 async def _fly(args: argparse.Namespace) -> int:
     from companion.clock import MonotonicClock
     from companion.link.factory import open_link
-    from companion.mission import Mission
+    from companion.mission import Mission, param_preflight
 
     extra: dict[str, Any] = {}
     if args.connect:
@@ -143,7 +143,7 @@ async def _fly(args: argparse.Namespace) -> int:
             pass
     try:
         if not args.skip_param_check:
-            mission.preflight_hook = _param_preflight
+            mission.preflight_hook = param_preflight
         res = await mission.run(takeover=args.takeover)
     except asyncio.CancelledError:
         print("stopped now (second Ctrl-C)", file=sys.stderr)
@@ -156,20 +156,6 @@ async def _fly(args: argparse.Namespace) -> int:
         return EXIT_OK
     print(f"companion fly: {res.reason}", file=sys.stderr)
     return EXIT_FAILSAFE
-
-
-async def _param_preflight(mission) -> None:
-    """Refuse to fly when PX4 parameters the controller relies on have unsafe values."""
-    from companion.errors import FailsafeError
-    try:
-        from companion.params_tool import preflight_param_check
-    except ImportError:
-        return
-    expected = mission.core.controller.expected_px4_params() if hasattr(
-        mission.core.controller, "expected_px4_params") else {}
-    problems = await preflight_param_check(mission.link, expected)
-    if problems:
-        raise FailsafeError("unsafe PX4 parameters: " + "; ".join(problems))
 
 
 def _open_recorder(path: str | None, cfg) -> Any:
@@ -227,9 +213,15 @@ def _demo(args: argparse.Namespace) -> int:
         log_path = args.log
         if log_path and len(variants) > 1 and i > 0:
             log_path = log_path.replace(".mcap", "") + "_norc.mcap"
-        rec = _open_recorder(log_path, cfg)
+        run_cfg = cfg
+        if not rc:
+            # the comparison wants to see how far off the paper's LQT lands without the RC, so the
+            # tracking-error failsafe (which would abort it mid-descent) is relaxed for that run
+            run_cfg = _load_cfg(args, {"failsafe.max_height_error_m": 5.0,
+                                       "failsafe.max_attitude_error_deg": 90.0})
+        rec = _open_recorder(log_path, run_cfg)
         try:
-            res = asyncio.run(run_lockstep(cfg, opts, recorder=rec))
+            res = asyncio.run(run_lockstep(run_cfg, opts, recorder=rec))
         finally:
             rec.close()
         rows.append((name, res.metrics))

@@ -13,6 +13,7 @@ import asyncio
 import dataclasses
 import math
 import time
+from pathlib import Path
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -21,7 +22,7 @@ import numpy as np
 from companion.clock import ManualClock, settle
 from companion.config import AppConfig
 from companion.core import Phase, TickResult
-from companion.mission import Mission, MissionResult, Outcome
+from companion.mission import Mission, MissionResult, Outcome, param_preflight
 from companion.recording.base import NullRecorder, Recorder
 
 
@@ -48,6 +49,8 @@ class DemoResult:
     trace: dict[str, np.ndarray] = field(default_factory=dict)
 
 
+SETTLE_NS = 2_000_000
+
 TRACE_KEYS = ("t", "phase", "height", "roll", "pitch", "ref_height", "ref_roll", "ref_pitch",
               "north", "east", "thrust", "height_est", "roll_est")
 
@@ -56,6 +59,10 @@ def stream_rates(cfg: AppConfig) -> dict[int, float]:
     """MAVLink message id -> rate the companion asks for (SET_MESSAGE_INTERVAL)."""
     return {30: cfg.link.attitude_hz, 31: 0.0, 105: cfg.link.imu_hz, 32: cfg.link.position_hz,
             132: cfg.link.distance_hz, 245: 5.0}
+
+
+#: The parameter file the demo's SITL loads, as a user would load it into PX4 (the repository's).
+DEFAULT_PARAMS_FILE = Path(__file__).resolve().parent.parent / "firmware_params" / "slope_lander_all.params"
 
 
 def build_sim(opts: DemoOptions, param_overrides: dict[str, float] | None = None):
@@ -77,8 +84,9 @@ def build_sim(opts: DemoOptions, param_overrides: dict[str, float] | None = None
         if "sensor_noise" in names:
             kw["sensor_noise"] = False
     plant_cfg = PlantConfig(**{k: v for k, v in kw.items() if k in names})
+    params_file = str(DEFAULT_PARAMS_FILE) if DEFAULT_PARAMS_FILE.is_file() else None
     return Simulation(SimConfig(plant=plant_cfg, seed=opts.seed, latency_ms=opts.latency_ms,
-                                param_overrides=dict(param_overrides or {})))
+                                params_file=params_file, param_overrides=dict(param_overrides or {})))
 
 
 def _truth_height(sim) -> float:
@@ -124,6 +132,9 @@ class LockstepRun:
                                   compid=cfg.link.compid, stream_rates=stream_rates(cfg))
         self.rec = recorder or NullRecorder()
         self.mission = Mission(cfg, self.link, self.clock, recorder=self.rec, rc_enabled=opts.rc)
+        if self.sim.cfg.params_file is not None:
+            # the same pre-flight parameter check as `companion fly` (the SITL loaded our file)
+            self.mission.preflight_hook = param_preflight
         self.trace: dict[str, list[float]] = {k: [] for k in TRACE_KEYS}
         self.mission.on_tick = self._on_tick
         self.sim_ns = 0
@@ -167,7 +178,10 @@ class LockstepRun:
         await settle()
         while not task.done():
             nd = clock.next_deadline_ns()
-            target = min(nd if nd is not None else self.sim_ns + step_ns, max_ns)
+            # never run more than SETTLE_NS ahead without letting the companion react to what it
+            # received (a command's ACK, a PARAM_VALUE): mission logic sees replies within 2 ms
+            target = min(nd if nd is not None else self.sim_ns + step_ns,
+                         self.sim_ns + SETTLE_NS, max_ns)
             while self.sim_ns < target:
                 sim.step()
                 self.sim_ns += step_ns

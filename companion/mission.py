@@ -34,6 +34,15 @@ MAV_LANDED_STATE_ON_GROUND = 1
 MAV_LANDED_STATE_IN_AIR = 2
 
 
+async def param_preflight(mission: "Mission") -> None:
+    """Refuse to fly when PX4 parameters the controller relies on have unsafe values."""
+    from companion.params_tool import expected_for_preflight, preflight_param_check
+    expected = expected_for_preflight(mission.cfg.controller.vehicle.hover_thrust_norm)
+    problems = await preflight_param_check(mission.link, expected)
+    if problems:
+        raise FailsafeError("unsafe PX4 parameters: " + "; ".join(problems))
+
+
 class Outcome(enum.Enum):
     LANDED = "landed and disarmed"
     ABORTED = "aborted"

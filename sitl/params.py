@@ -219,6 +219,10 @@ PARAM_DEFS: tuple[ParamDef, ...] = (
     _r("EKF2_RNG_GATE", 5.0, "SD", "rangefinder innovation gate", 1, 10, modeled=False),
     _r("EKF2_RNG_PITCH", 0.0, "rad", "rangefinder pitch offset", -0.75, 0.75, modeled=False),
     _r("EKF2_MIN_RNG", 0.1, "m", "expected rangefinder reading on ground", 0.01, 1, modeled=False),
+    _r("EKF2_RNG_POS_X", 0.0, "m", "rangefinder position, body x", -10, 10, modeled=False),
+    _r("EKF2_RNG_POS_Y", 0.0, "m", "rangefinder position, body y", -10, 10, modeled=False),
+    _r("EKF2_RNG_POS_Z", 0.0, "m", "rangefinder position, body z", -10, 10, modeled=False),
+    _i("EKF2_BARO_CTRL", 1, "", "barometer height fusion: 0 off, 1 on", 0, 1, modeled=False),
     # --- battery ------------------------------------------------------------------------------
     _i("BAT1_N_CELLS", 4, "", "battery cells in series", 1, 14),
     _r("BAT1_CAPACITY", 5000.0, "mAh", "battery capacity", -1, 100000),

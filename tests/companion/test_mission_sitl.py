@@ -48,12 +48,23 @@ def test_demo_lands_on_a_10deg_slope_with_paper_mismatch_and_disarms():
 
 
 def test_failsafe_offboard_rejected_leaves_the_vehicle_holding():
-    # MAV_FWDEXTSP = 0: PX4 ignores external setpoints, so OFFBOARD is refused
-    run, res = _run(param_overrides={"MAV_FWDEXTSP": 0})
+    # the setpoint stream never reaches PX4 (SET_ATTITUDE_TARGET, id 82, lost on the way):
+    # PX4 answers DO_SET_MODE(OFFBOARD) with TEMPORARILY_REJECTED
+    run, res = _run(uplink_filter=lambda frame, t: None if _msg_id(frame) == 82 else frame)
     assert not res.mission.ok
     assert res.mission.reason.startswith("offboard rejected"), res.mission.reason
+    assert "MAV_RESULT 1" in res.mission.reason
     assert run.sim.commander.mode is Mode.AUTO_LOITER and run.sim.commander.armed
     assert run.mission.core.t0_s is None                      # never started the landing
+
+
+def test_preflight_refuses_unsafe_px4_parameters_before_touching_the_vehicle():
+    run, res = _run(param_overrides={"MAV_FWDEXTSP": 0, "COM_OF_LOSS_T": 5.0})
+    assert not res.mission.ok
+    assert res.mission.reason.startswith("unsafe PX4 parameters"), res.mission.reason
+    assert "MAV_FWDEXTSP" in res.mission.reason and "COM_OF_LOSS_T" in res.mission.reason
+    assert run.mission.core.ticks == 0                        # not a single setpoint sent
+    assert run.sim.commander.mode is Mode.AUTO_LOITER
 
 
 def test_failsafe_offboard_lost_when_the_pilot_switches_mode():
