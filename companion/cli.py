@@ -78,6 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--gust", type=float, default=0.0, help="gust standard deviation (m/s)")
     demo.add_argument("--latency-ms", type=float, default=10.0, help="companion -> PX4 link latency")
     demo.add_argument("--json", action="store_true", help="print the figures as one JSON object on the last line")
+    demo.add_argument("--seeds", type=int, metavar="N",
+                      help="run N seeds (from --seed) per variant and print the mean of every figure "
+                           "(|error| means for the signed touchdown errors); no log")
     _add_common_config(demo)
 
     rp = sub.add_parser("replay", help="re-run estimator and controller on a recorded MCAP log")
@@ -177,6 +180,7 @@ def _demo_table(rows: list[tuple[str, dict[str, Any]]]) -> str:
             ("normal_speed_mps", "normal speed at touchdown (m/s)", "{:.3f}"),
             ("tangential_speed_mps", "tangential speed at touchdown (m/s)", "{:.3f}"),
             ("landing_point_error_m", "landing-point error (m)", "{:.3f}"),
+            ("touchdown_time_error_s", "touchdown time - tf (ms)", "{:.1f}", 1e3),
             ("touchdown_time_s", "touchdown time (s, sim)", "{:.3f}"),
             ("tf_s", "planned tf (s, sim)", "{:.3f}"),
             ("sim_s", "simulated time (s)", "{:.1f}"),
@@ -206,6 +210,8 @@ def _demo(args: argparse.Namespace) -> int:
         ("RC off" if args.no_rc else "RC on", not args.no_rc)]
     rows = []
     all_ok = True
+    if args.seeds:
+        return _demo_seeds(args, cfg, variants)
     for i, (name, rc) in enumerate(variants):
         opts = DemoOptions(slope_roll_deg=cfg.slope.roll_deg, slope_pitch_deg=cfg.slope.pitch_deg,
                            height_m=args.height, seed=args.seed, rc=rc, mismatch=args.mismatch,
@@ -213,19 +219,14 @@ def _demo(args: argparse.Namespace) -> int:
         log_path = args.log
         if log_path and len(variants) > 1 and i > 0:
             log_path = log_path.replace(".mcap", "") + "_norc.mcap"
-        run_cfg = cfg
-        if not rc:
-            # the comparison wants to see how far off the paper's LQT lands without the RC, so the
-            # tracking-error failsafe (which would abort it mid-descent) is relaxed for that run
-            run_cfg = _load_cfg(args, {"failsafe.max_height_error_m": 5.0,
-                                       "failsafe.max_attitude_error_deg": 90.0})
+        run_cfg = _variant_cfg(args, cfg, rc)
         rec = _open_recorder(log_path, run_cfg)
         try:
             res = asyncio.run(run_lockstep(run_cfg, opts, recorder=rec))
         finally:
             rec.close()
         rows.append((name, res.metrics))
-        all_ok &= bool(res.metrics["landed_ok"])
+        all_ok &= res.mission.ok
         if not res.mission.ok:
             print(f"{name}: mission aborted: {res.mission.reason}", file=sys.stderr)
     print(f"slope-lander demo: {cfg.slope.roll_deg:g}° roll / {cfg.slope.pitch_deg:g}° pitch slope, "
@@ -239,6 +240,47 @@ def _demo(args: argparse.Namespace) -> int:
             out["no_rc"] = rows[1][1]
         print(json.dumps(_json_safe(out)))
     return EXIT_OK if all_ok else EXIT_FAILSAFE
+
+
+def _variant_cfg(args: argparse.Namespace, cfg, rc: bool):
+    if rc:
+        return cfg
+    # the comparison wants to see how far off the paper's LQT lands without the RC, so the
+    # tracking-error failsafe (which would abort it mid-descent) is relaxed for that run
+    return _load_cfg(args, {"failsafe.max_height_error_m": 5.0, "failsafe.max_attitude_error_deg": 90.0})
+
+
+def _demo_seeds(args: argparse.Namespace, cfg, variants) -> int:
+    from companion.demo import DemoOptions, run_seeds, summarize
+
+    rows = []
+    for name, rc in variants:
+        opts = DemoOptions(slope_roll_deg=cfg.slope.roll_deg, slope_pitch_deg=cfg.slope.pitch_deg,
+                           height_m=args.height, seed=args.seed, rc=rc, mismatch=args.mismatch,
+                           wind_m_s=args.wind, gust_m_s=args.gust, latency_ms=args.latency_ms)
+        runs = run_seeds(_variant_cfg(args, cfg, rc), opts, range(args.seed, args.seed + args.seeds))
+        summ = summarize(runs)
+        for k in ("touchdown_roll_error_rad", "touchdown_attitude_error_rad", "height_error_at_tf_m",
+                  "touchdown_time_error_s"):
+            summ[k] = summ[k + "_mean_abs"]
+        rows.append((name, summ))
+    print(f"slope-lander demo: mean over seeds {args.seed}..{args.seed + args.seeds - 1}, "
+          f"{cfg.slope.roll_deg:g}° roll / {cfg.slope.pitch_deg:g}° pitch, from {args.height:g} m, "
+          f"mismatch {args.mismatch}, wind {args.wind:g} m/s, latency {args.latency_ms:g} ms "
+          f"(landed ok = fraction of runs; errors are mean |error|)")
+    print(_demo_table(rows))
+    if len(rows) == 2:
+        a, b = rows[0][1], rows[1][1]
+        for k, label in (("touchdown_roll_error_rad", "touchdown roll error"),
+                         ("height_error_at_tf_m", "height error at tf"), ("roll_rmse_rad", "roll RMSE")):
+            if a.get(k) and b.get(k):
+                print(f"{label}: RC off / RC on = {b[k] / a[k]:.1f}x")
+    if args.json:
+        out = dict(rows[0][1])
+        if len(rows) > 1:
+            out["no_rc"] = rows[1][1]
+        print(json.dumps(_json_safe(out)))
+    return EXIT_OK
 
 
 def _json_safe(v: Any) -> Any:

@@ -229,6 +229,9 @@ def compute_metrics(mres: MissionResult, truth: dict[str, Any], tr: dict[str, np
         "leg_spread_m": truth.get("leg_spread_m"),
         "slid_m": truth.get("slid_m"), "tipped": truth.get("tipped"),
         "t0_s": mres.t0_s, "tf_s": mres.tf_s,
+        "touchdown_time_error_s": (truth["touchdown_time_s"] - mres.tf_s
+                                   if truth.get("touchdown_time_s") is not None and mres.tf_s is not None
+                                   else None),
         "sim_s": sim_s, "wall_s": wall_s, "rtf": sim_s / wall_s if wall_s > 0 else nan,
         "loop_ticks": mres.loop.ticks, "loop_missed_ticks": mres.loop.missed,
         "estimator_rejected": sum(mres.rejected.values()),
@@ -246,3 +249,25 @@ def compute_metrics(mres: MissionResult, truth: dict[str, Any], tr: dict[str, np
     for key in ("roll_rmse_rad", "height_rmse_m", "height_error_at_tf_m"):
         m.setdefault(key, nan)
     return m
+
+
+def run_seeds(cfg: AppConfig, opts: DemoOptions, seeds: range | list[int]) -> list[dict[str, Any]]:
+    """One lockstep landing per seed (same options otherwise); returns their metrics."""
+    out = []
+    for seed in seeds:
+        res = asyncio.run(run_lockstep(cfg, dataclasses.replace(opts, seed=seed)))
+        out.append(res.metrics)
+    return out
+
+
+def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Mean of every numeric metric over runs (NaN-aware), plus counts; booleans become rates."""
+    keys = [k for k, v in rows[0].items() if isinstance(v, (int, float)) or v is None]
+    out: dict[str, Any] = {"runs": len(rows)}
+    for k in keys:
+        vals = np.array([float(r[k]) if r.get(k) is not None else np.nan for r in rows], dtype=float)
+        out[k] = float(np.nanmean(vals)) if np.isfinite(vals).any() else float("nan")
+        if k in ("touchdown_roll_error_rad", "touchdown_attitude_error_rad", "height_error_at_tf_m",
+                 "touchdown_time_error_s"):
+            out[k + "_mean_abs"] = float(np.nanmean(np.abs(vals))) if np.isfinite(vals).any() else float("nan")
+    return out
