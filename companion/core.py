@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -28,13 +29,18 @@ class Phase(enum.Enum):
     ABORTED = "aborted"      # a failsafe fired: the mission hands the vehicle to PX4
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True)
 class TickResult:
     setpoint: RateThrustSetpoint | None
     phase: Phase
     estimate: StateEstimate | None
-    diag: dict[str, float]
+    raw_diag: Any = None          # the controller's Diagnostics (or a small dict)
     fault: str | None = None
+
+    @functools.cached_property
+    def diag(self) -> dict[str, float]:
+        """Flat name -> number view of every controller internal (built only when asked)."""
+        return _diag_dict(self.raw_diag) if self.raw_diag is not None else {}
 
 
 class FlightCore:
@@ -106,12 +112,12 @@ class FlightCore:
         t_s = t_ns * 1e-9
         est = self.estimator.estimate()
         if self.phase in (Phase.IDLE, Phase.ABORTED) or est is None:
-            return TickResult(None, self.phase, est, {}, self.fault)
+            return TickResult(None, self.phase, est, None, self.fault)
         fault = self._check(est, t_ns)
         if fault is not None and self.phase in (Phase.HOLD, Phase.LANDING):
             self.fault = fault
             self.phase = Phase.ABORTED
-            return TickResult(None, self.phase, est, {}, fault)
+            return TickResult(None, self.phase, est, None, fault)
         if self.phase == Phase.LANDING and self.tf_s is not None and t_s >= self.tf_s and (
                 est.height_m - self.controller.touchdown_height_m <= self.cfg.mission.touchdown_detect_m
                 or t_s >= self.tf_s + self.cfg.mission.touchdown_timeout_s):
@@ -133,16 +139,15 @@ class FlightCore:
         if not sp.is_finite():
             self.fault = "controller produced a non-finite setpoint"
             self.phase = Phase.ABORTED
-            return TickResult(None, self.phase, est, {}, self.fault)
+            return TickResult(None, self.phase, est, None, self.fault)
         self.last_setpoint = sp
-        d = _diag_dict(diag)
         if self.phase == Phase.LANDING:
-            err = self._tracking_fault(est, d)
+            err = self._tracking_fault(est, diag.y_ref)
             if err is not None:
                 self.fault = err
                 self.phase = Phase.ABORTED
-                return TickResult(None, self.phase, est, d, err)
-        return TickResult(sp, self.phase, est, d)
+                return TickResult(None, self.phase, est, diag, err)
+        return TickResult(sp, self.phase, est, diag)
 
     def _check(self, est: StateEstimate, t_ns: int) -> str | None:
         if not est.is_finite():
@@ -156,22 +161,26 @@ class FlightCore:
             return f"estimator fault: {fault}"
         return None
 
-    def _tracking_fault(self, est: StateEstimate, d: dict[str, float]) -> str | None:
+    def _tracking_fault(self, est: StateEstimate, y_ref: tuple[float, ...]) -> str | None:
+        """Tracking error so large that the touchdown would miss: abort while there is height."""
         fs = self.cfg.failsafe
-        ref_h = d.get("y_ref_height")
-        if ref_h is not None and math.isfinite(ref_h) and abs(est.height_m - ref_h) > fs.max_height_error_m:
+        ref_h = y_ref[0]
+        if math.isfinite(ref_h) and abs(est.height_m - ref_h) > fs.max_height_error_m:
             return (f"predicted touchdown error too large: height {est.height_m:.3f} m vs reference "
                     f"{ref_h:.3f} m")
-        for ch, val in (("roll", est.roll_rad), ("pitch", est.pitch_rad)):
-            ref = d.get(f"y_ref_{ch}")
-            if ref is not None and math.isfinite(ref) and abs(val - ref) > math.radians(fs.max_attitude_error_deg):
-                return f"predicted touchdown error too large: {ch} {math.degrees(val):.1f}° vs reference {math.degrees(ref):.1f}°"
+        lim = math.radians(fs.max_attitude_error_deg)
+        for ch, val, ref in (("roll", est.roll_rad, y_ref[1]), ("pitch", est.pitch_rad, y_ref[2])):
+            if math.isfinite(ref) and abs(val - ref) > lim:
+                return (f"predicted touchdown error too large: {ch} {math.degrees(val):.1f}° vs "
+                        f"reference {math.degrees(ref):.1f}°")
         return None
 
 
 def _fields(obj: Any) -> dict[str, Any]:
-    import dataclasses
     return {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj) if f.init}
+
+
+_KEY_CACHE: dict[tuple[str, ...], tuple[str, ...]] = {}
 
 
 def _diag_dict(diag: Any) -> dict[str, float]:
@@ -179,7 +188,12 @@ def _diag_dict(diag: Any) -> dict[str, float]:
         return diag
     if hasattr(diag, "as_dict"):
         # flat names without dots, so Foxglove message paths (/control/diag.y_ref_roll) work
-        return {k.replace(".", "_"): v for k, v in diag.as_dict().items()}
+        d = diag.as_dict()
+        keys = tuple(d)
+        names = _KEY_CACHE.get(keys)
+        if names is None:
+            names = _KEY_CACHE[keys] = tuple(k.replace(".", "_") for k in keys)
+        return dict(zip(names, d.values()))
     import dataclasses
     if dataclasses.is_dataclass(diag):
         return {k: v for k, v in dataclasses.asdict(diag).items()}

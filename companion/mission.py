@@ -78,6 +78,7 @@ class Mission:
         self.link = link
         self.clock = clock
         self.rec = recorder or NullRecorder()
+        self._recording = not isinstance(self.rec, NullRecorder)
         self.core = FlightCore(cfg, rc_enabled=rc_enabled)
         self.stop = stop or asyncio.Event()
         self.stats = LoopStats()
@@ -98,7 +99,8 @@ class Mission:
     def _on_sample(self, sample: Any, t_ns: int) -> None:
         if isinstance(sample, VehicleStatus):
             return
-        self.rec.log("/core/sample", t_ns, sample_fields(sample))
+        if self._recording:
+            self.rec.log("/core/sample", t_ns, sample_fields(sample))
         self.core.on_sample(sample, t_ns)
 
     def _command(self, name: str, **args: Any) -> None:
@@ -107,15 +109,29 @@ class Mission:
         self.core.command(name, t, **args)
 
     def _tick(self, t_ns: int) -> bool:
-        self.rec.log("/core/tick", t_ns, {"t_ns": t_ns})
+        rec = self._recording
+        if rec:
+            self.rec.log("/core/tick", t_ns, {"t_ns": t_ns})
         res = self.core.tick(t_ns)
         if res.setpoint is not None:
             sp = res.setpoint
             try:
                 self.link.send_rates(sp, int(t_ns // 1_000_000) & 0xFFFFFFFF)
-            except (LinkError, OSError) as exc:
+            except (LinkError, OSError, ValueError) as exc:
                 self._loop_fault = f"link loss: cannot send setpoint ({exc})"
                 return False
+        if rec:
+            self._record_tick(res, t_ns)
+        if self.on_tick is not None:
+            self.on_tick(res, t_ns)
+        if res.phase is Phase.ABORTED:
+            self._loop_fault = res.fault or "aborted"
+            return False
+        return True
+
+    def _record_tick(self, res: TickResult, t_ns: int) -> None:
+        if res.setpoint is not None:
+            sp = res.setpoint
             self.rec.log("/control/setpoint", t_ns, {
                 "roll_rate_rad_s": sp.roll_rate_rad_s, "pitch_rate_rad_s": sp.pitch_rate_rad_s,
                 "yaw_rate_rad_s": sp.yaw_rate_rad_s, "thrust_norm": sp.thrust_norm,
@@ -131,14 +147,10 @@ class Mission:
                 "vd_m_s": e.vel_ned_m_s[2], "valid": e.valid})
         if res.diag:
             self.rec.log("/control/diag", t_ns, res.diag)
-        if self.on_tick is not None:
-            self.on_tick(res, t_ns)
-        if res.phase is Phase.ABORTED:
-            self._loop_fault = res.fault or "aborted"
-            return False
-        return True
 
     def _on_timing(self, deadline: int, start: int, end: int, missed: int) -> None:
+        if not self._recording:
+            return
         self.rec.log("/loop/timing", end, {"deadline_ns": deadline, "start_ns": start,
                                             "end_ns": end, "missed": missed,
                                             "lateness_us": (start - deadline) / 1e3,

@@ -1,0 +1,89 @@
+"""Companion loop figures (issue 4).
+
+- ``demo_rtf``: simulated seconds per wall second of ``companion demo`` (lockstep, real MAVLink
+  bytes, the whole mission), median of 3.
+- Real time over UDP against a separately started ``sitl`` process on this machine, 250 Hz for
+  ``SLOPE_BENCH_RT_S`` seconds (default 60) of OFFBOARD hover followed by the landing:
+  ``loop_jitter_p99_ms`` (tick start - deadline), ``loop_missed_ticks``, ``tick_p99_us``
+  (estimate + control + encode + send), and the same with the MAVSDK backend (``mavsdk_`` prefix).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import pathlib
+import statistics
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+GROUP = "companion"
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+def _demo_rtf() -> float:
+    from companion.config import load_config
+    from companion.demo import DemoOptions, run_lockstep
+    vals = []
+    for seed in range(3):
+        res = asyncio.run(run_lockstep(load_config(None, {}), DemoOptions(seed=seed)))
+        vals.append(res.metrics["sim_s"] / res.metrics["wall_s"])
+    return statistics.median(vals)
+
+
+async def _realtime(backend: str, port: int, hover_s: float) -> dict[str, float]:
+    from companion.clock import MonotonicClock
+    from companion.config import load_config
+    from companion.demo import stream_rates
+    from companion.link.factory import open_link
+    from companion.mission import Mission
+
+    cfg = load_config(None, {"mission.settle_s": hover_s, "link.url": f"udpin://0.0.0.0:{port}",
+                             "link.backend": backend})
+    clock = MonotonicClock()
+    kw = {"stream_rates": stream_rates(cfg)}
+    link = open_link(cfg.link.url, backend=backend, clock=clock, **kw)
+    mission = Mission(cfg, link, clock)
+    try:
+        res = await mission.run(takeover=True)
+    finally:
+        await link.close()
+    late = np.array(res.loop.lateness_ns, dtype=float)
+    dur = np.array(res.loop.duration_ns, dtype=float)
+    return {"ok": float(res.ok), "jitter_p99_ms": float(np.percentile(late, 99) / 1e6),
+            "missed": float(res.loop.missed), "tick_p99_us": float(np.percentile(dur, 99) / 1e3),
+            "tick_median_us": float(np.median(dur) / 1e3), "ticks": float(res.loop.ticks),
+            "reason": res.reason}
+
+
+def _with_sitl(backend: str, instance: int, hover_s: float) -> dict[str, float]:
+    sitl = subprocess.Popen(
+        [sys.executable, "-m", "sitl", "--start", "hover", "--height", "1", "--slope-roll-deg", "10",
+         "--instance", str(instance), "--no-gcs", "--duration", str(hover_s + 40),
+         "--params", str(ROOT / "firmware_params" / "slope_lander_all.params")],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(1.0)
+        return asyncio.run(_realtime(backend, 14540 + instance, hover_s))
+    finally:
+        sitl.terminate()
+        sitl.wait(timeout=10)
+
+
+def run() -> dict[str, float]:
+    hover_s = float(os.environ.get("SLOPE_BENCH_RT_S", "60"))
+    out: dict[str, float] = {"demo_rtf": _demo_rtf()}
+    for prefix, backend, inst in (("", "pymavlink", 7), ("mavsdk_", "mavsdk", 8)):
+        r = _with_sitl(backend, inst, hover_s)
+        if not r["ok"]:
+            print(f"{backend}: mission did not land: {r['reason']}", file=sys.stderr)
+        out[f"{prefix}loop_jitter_p99_ms"] = r["jitter_p99_ms"]
+        out[f"{prefix}loop_missed_ticks"] = r["missed"]
+        out[f"{prefix}tick_p99_us"] = r["tick_p99_us"]
+        out[f"{prefix}tick_median_us"] = r["tick_median_us"]
+        out[f"{prefix}loop_ticks"] = r["ticks"]
+        out[f"{prefix}landed"] = r["ok"]
+    return out
