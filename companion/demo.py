@@ -152,16 +152,17 @@ class LockstepRun:
     def _on_tick(self, res: TickResult, t_ns: int) -> None:
         if res.setpoint is None:
             return
-        sim, tr, d = self.sim, self.trace, res.diag
+        sim, tr = self.sim, self.trace
         r, p, _ = _truth_euler(sim)
         tr["t"].append(t_ns * 1e-9)
         tr["phase"].append({Phase.HOLD: 0, Phase.LANDING: 1, Phase.CUT: 2}.get(res.phase, -1))
         tr["height"].append(_truth_height(sim))
         tr["roll"].append(r)
         tr["pitch"].append(p)
-        tr["ref_height"].append(float(d.get("y_ref_height", math.nan)))
-        tr["ref_roll"].append(float(d.get("y_ref_roll", math.nan)))
-        tr["ref_pitch"].append(float(d.get("y_ref_pitch", math.nan)))
+        y_ref = getattr(res.raw_diag, "y_ref", (math.nan,) * 3)
+        tr["ref_height"].append(float(y_ref[0]))
+        tr["ref_roll"].append(float(y_ref[1]))
+        tr["ref_pitch"].append(float(y_ref[2]))
         pos = sim.plant.state.pos_ned_m
         tr["north"].append(float(pos[0]))
         tr["east"].append(float(pos[1]))
