@@ -70,6 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="land on the built-in SITL in lockstep (the README's first command)")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--height", type=float, default=1.0, help="start height above the slope (m)")
+    demo.add_argument("--start", choices=["hover", "ground"], default="hover",
+                      help="hover: take over above the slope (the paper's t0); ground: arm, take off "
+                           "and reposition above the landing point with PX4's modes first")
     demo.add_argument("--no-rc", action="store_true", help="disable the robust compensator")
     demo.add_argument("--compare", action="store_true", help="run with and without RC and compare")
     demo.add_argument("--mismatch", choices=["none", "paper"], default="none",
@@ -215,7 +218,8 @@ def _demo(args: argparse.Namespace) -> int:
     for i, (name, rc) in enumerate(variants):
         opts = DemoOptions(slope_roll_deg=cfg.slope.roll_deg, slope_pitch_deg=cfg.slope.pitch_deg,
                            height_m=args.height, seed=args.seed, rc=rc, mismatch=args.mismatch,
-                           wind_m_s=args.wind, gust_m_s=args.gust, latency_ms=args.latency_ms)
+                           wind_m_s=args.wind, gust_m_s=args.gust, latency_ms=args.latency_ms,
+                           start=args.start)
         log_path = args.log
         if log_path and len(variants) > 1 and i > 0:
             log_path = log_path.replace(".mcap", "") + "_norc.mcap"

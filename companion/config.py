@@ -89,7 +89,9 @@ class MissionConfig:
     touchdown_detect_m: float = 0.004          # from tf on: touchdown once height <= touchdown height + this
     touchdown_timeout_s: float = 0.5           # ... or this long after tf, whichever comes first
     disarm_timeout_s: float = 6.0              # wait this long for PX4's auto-disarm, then disarm explicitly
-    takeoff_height_m: float = 1.0              # full mission: climb to this height above the landing point
+    takeoff_height_m: float = 1.5              # full mission: AUTO_TAKEOFF to this height above the take-off point
+    landing_point_ne_m: tuple[float, float] | None = None   # PX4 local NED; None: where the takeover happens
+    reposition_tolerance_m: float = 0.15       # full mission: "above the landing point" within this
     offboard_ack_timeout_s: float = 2.0
 
     def __post_init__(self) -> None:
@@ -107,6 +109,9 @@ class MissionConfig:
         _check_range("mission", self, "touchdown_timeout_s", 0.0, 5.0)
         _check_range("mission", self, "disarm_timeout_s", 0.5, 60.0)
         _check_range("mission", self, "takeoff_height_m", 0.3, 20.0)
+        _check_range("mission", self, "reposition_tolerance_m", 0.01, 5.0)
+        if self.landing_point_ne_m is not None and not all(math.isfinite(v) for v in self.landing_point_ne_m):
+            raise ConfigError(f"mission.landing_point_ne_m = {self.landing_point_ne_m!r}: expected two finite numbers")
         _check_range("mission", self, "offboard_ack_timeout_s", 0.1, 10.0)
 
 

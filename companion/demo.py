@@ -39,6 +39,7 @@ class DemoOptions:
     latency_ms: float = 10.0
     noise: bool = True
     max_sim_s: float = 60.0
+    start: str = "hover"            # hover: takeover above the slope; ground: full mission from the ground
 
 
 @dataclass
@@ -73,7 +74,7 @@ def build_sim(opts: DemoOptions, param_overrides: dict[str, float] | None = None
     nominal = paper_vehicle()
     true = mismatch_paper(nominal) if opts.mismatch == "paper" else None
     kw: dict[str, Any] = dict(nominal=nominal, true=true, slope_roll_deg=opts.slope_roll_deg,
-                              slope_pitch_deg=opts.slope_pitch_deg, start="hover",
+                              slope_pitch_deg=opts.slope_pitch_deg, start=opts.start,
                               start_height_m=opts.height_m, wind_ned_m_s=(opts.wind_m_s, 0.0, 0.0),
                               gust_std_m_s=opts.gust_m_s)
     names = {f.name for f in dataclasses.fields(PlantConfig)}
@@ -121,6 +122,9 @@ class LockstepRun:
         from companion.link.pymavlink_link import PymavlinkLink
         from companion.link.transport import MemoryTransport
 
+        if opts.start == "ground" and cfg.mission.landing_point_ne_m is None:
+            # the SITL's landing patch is centred on the local origin
+            cfg = dataclasses.replace(cfg, mission=dataclasses.replace(cfg.mission, landing_point_ne_m=(0.0, 0.0)))
         self.cfg, self.opts = cfg, opts
         self.sim = sim if sim is not None else build_sim(opts, param_overrides)
         self.clock = ManualClock(0)
@@ -173,7 +177,7 @@ class LockstepRun:
     async def run(self) -> DemoResult:
         sim, clock = self.sim, self.clock
         wall0 = time.perf_counter()
-        task = asyncio.create_task(self.mission.run(takeover=True), name="mission")
+        task = asyncio.create_task(self.mission.run(takeover=self.opts.start == "hover"), name="mission")
         step_ns = int(round(sim.cfg.physics_dt_s * 1e9))
         max_ns = int(self.opts.max_sim_s * 1e9)
         await settle()

@@ -89,6 +89,7 @@ class Mission:
         self.keep_ticks = False
         self.on_tick = None   # optional callback(TickResult, t_ns) for the demo's metrics
         self.preflight_hook = None   # optional async fn(mission) run after connecting (param checks)
+        self._gpi: dict[str, Any] | None = None
 
     # ---------------------------------------------------------------- plumbing
     def _set_state(self, state: str, **info: Any) -> None:
@@ -102,6 +103,10 @@ class Mission:
         if self._recording:
             self.rec.log("/core/sample", t_ns, sample_fields(sample))
         self.core.on_sample(sample, t_ns)
+
+    def _on_message(self, direction: str, name: str, fields: dict[str, Any], raw: bytes, t_ns: int) -> None:
+        if direction == "in" and name == "GLOBAL_POSITION_INT":
+            self._gpi = fields
 
     def _command(self, name: str, **args: Any) -> None:
         t = self.clock.now_ns()
@@ -193,6 +198,7 @@ class Mission:
                                           "rc_enabled": json.dumps(self.core.controller_rc_enabled)})
         self.link.add_sample_listener(self._on_sample)
         self.link.add_message_listener(self.rec.log_mavlink)
+        self.link.add_message_listener(self._on_message)
         result = MissionResult(Outcome.ABORTED, loop=self.stats)
         try:
             await self._fly(takeover, result)
@@ -225,7 +231,8 @@ class Mission:
         if not takeover:
             await self._take_off()
         self._verify_hover()
-        self._command("hold")
+        lp = cfg.mission.landing_point_ne_m
+        self._command("hold", **({"landing_point_ne": list(lp)} if lp is not None else {}))
         self._set_state("prestream")
         self._loop_task = asyncio.create_task(
             run_fixed_rate(self.clock, cfg.loop.period_ns, self._tick, stats=self.stats,
@@ -295,19 +302,44 @@ class Mission:
             raise FailsafeError(f"takeover refused: tilt {tilt:.1f}° > {m.max_start_tilt_deg}°")
 
     async def _take_off(self) -> None:
-        """Full mission from the ground: arm, AUTO_TAKEOFF, then hold (AUTO_LOITER) above the start."""
-        self._set_state("arming")
+        """Full mission from the ground with PX4's own modes: arm, AUTO_TAKEOFF, Hold, then
+        DO_REPOSITION above the landing point (``mission.landing_point_ne_m``, PX4 local NED)."""
+        m = self.cfg.mission
         st = self.link.status
         if st is not None and st.armed:
             raise FailsafeError("refusing to take off: vehicle already armed")
+        await self._wait_for(lambda: self._gpi is not None, 5.0, "GLOBAL_POSITION_INT")
+        self._set_state("arming")
         await self.link.arm()
         await self._wait_for(lambda: self.link.status is not None and self.link.status.armed, 2.0, "armed")
-        self._set_state("takeoff")
-        await self.link.set_px4_mode(PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF)
-        await self._wait_for(lambda: (self.link.status is not None
+        self._set_state("takeoff", height_m=m.takeoff_height_m)
+        alt_amsl = self._gpi["alt"] / 1000.0 + m.takeoff_height_m
+        nan = float("nan")
+        await self.link.command_long(22, nan, nan, nan, nan, nan, nan, alt_amsl)   # MAV_CMD_NAV_TAKEOFF
+        await self._wait_for(lambda: (self.link.status is not None and self.link.status.main_mode == PX4_MAIN_AUTO
                                       and self.link.status.sub_mode == PX4_AUTO_LOITER), 30.0,
-                             "take-off to finish (AUTO_LOITER)")
+                             "take-off to finish (PX4 switches to Hold)")
+        if m.landing_point_ne_m is not None:
+            n_lp, e_lp = m.landing_point_ne_m
+            pos = self.core.estimator.pos
+            g = self._gpi
+            assert pos is not None and g is not None
+            lat0, lon0 = g["lat"] / 1e7, g["lon"] / 1e7
+            dn, de = n_lp - pos.pos_ned_m[0], e_lp - pos.pos_ned_m[1]
+            lat = lat0 + math.degrees(dn / 6378137.0)
+            lon = lon0 + math.degrees(de / (6378137.0 * math.cos(math.radians(lat0))))
+            self._set_state("reposition", north_m=n_lp, east_m=e_lp)
+            # MAV_CMD_DO_REPOSITION: speed default, flag 1 = change mode, yaw unchanged, altitude kept
+            await self.link.command_long(192, -1.0, 1.0, 0.0, nan, lat, lon, nan)
+
+            def above_point() -> bool:
+                p = self.core.estimator.pos
+                return (p is not None and math.hypot(p.pos_ned_m[0] - n_lp, p.pos_ned_m[1] - e_lp)
+                        < m.reposition_tolerance_m and math.hypot(*p.vel_ned_m_s) < 0.1)
+            await self._wait_for(above_point, 30.0, "the vehicle above the landing point")
+        self._set_state("hover_before_takeover")
         await self._sleep(2.0)
+        await self._wait_for(lambda: self.core.estimator.ready(), 5.0, "an estimate above the slope")
 
     async def _hand_over(self, reason: str) -> None:
         """Give the vehicle to PX4 if it is in the air and we were flying it."""

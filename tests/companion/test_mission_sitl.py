@@ -152,3 +152,12 @@ def test_failsafe_user_abort_first_ctrl_c_hands_over_to_hold():
     assert not res.mission.ok and res.mission.reason.startswith("user abort"), res.mission.reason
     assert run.sim.commander.mode is Mode.AUTO_LOITER and run.sim.commander.armed
     assert run.sim.plant.state.pos_ned_m[2] < -0.3
+
+
+def test_full_mission_from_the_ground_takeoff_reposition_land_disarm():
+    run, res = _run(opts=DemoOptions(start="ground", max_sim_s=60.0))
+    assert res.mission.ok, res.mission.reason
+    assert run.mission.state == "disarmed"
+    assert res.truth["on_patch"] and not res.truth["tipped"]
+    assert res.metrics["touchdown_attitude_error_rad"] < 0.01
+    assert res.truth["armed"] is False
