@@ -16,6 +16,7 @@ import asyncio
 import json
 import logging
 import math
+import os
 import signal
 import sys
 from typing import Any
@@ -124,7 +125,10 @@ async def _fly(args: argparse.Namespace) -> int:
         extra["link.backend"] = args.backend
     cfg = _load_cfg(args, extra)
     clock = MonotonicClock()
-    rec = _open_recorder(args.log, cfg)
+    rec = _open_recorder(args.log, cfg, metadata={
+        "command": "fly", "url": cfg.link.url, "backend": cfg.link.backend,
+        "slope_roll_deg": cfg.slope.roll_deg, "slope_pitch_deg": cfg.slope.pitch_deg,
+        "takeover": args.takeover, "rc_enabled": not args.no_rc})
     link = open_link(cfg.link.url, backend=cfg.link.backend, clock=clock,
                      sysid=cfg.link.sysid, compid=cfg.link.compid)
     stop = asyncio.Event()
@@ -164,12 +168,35 @@ async def _fly(args: argparse.Namespace) -> int:
     return EXIT_FAILSAFE
 
 
-def _open_recorder(path: str | None, cfg) -> Any:
+def _open_recorder(path: str | None, cfg, *, lockstep: bool = False,
+                   metadata: dict[str, Any] | None = None, params_files: list[str] | None = None) -> Any:
+    """An MCAP recorder (or a null one without ``--log``), with the run's metadata, the params
+    files as attachments, and the text log forwarded to ``/log``.
+
+    In lockstep nothing waits on the wall clock, so the recorder blocks instead of dropping when
+    its queue is full: a demo log is complete.
+    """
     from companion.recording.base import NullRecorder
     if not path:
         return NullRecorder()
-    from companion.recording.mcap_recorder import McapRecorder
-    return McapRecorder(path)
+    from companion.recording.mcap_recorder import McapLogHandler, McapRecorder
+    rec = McapRecorder(path, block_when_full=lockstep,
+                       run_metadata={k: str(v) for k, v in (metadata or {}).items()})
+    for f in params_files or []:
+        try:
+            data = open(f, "rb").read()
+        except OSError:
+            continue
+        rec.attach(os.path.basename(f), "text/plain", data)
+    handler = McapLogHandler(rec)
+    logging.getLogger().addHandler(handler)
+    orig_close = rec.close
+
+    def close() -> None:
+        logging.getLogger().removeHandler(handler)
+        orig_close()
+    rec.close = close  # type: ignore[method-assign]
+    return rec
 
 
 # --------------------------------------------------------------------------- demo
@@ -224,7 +251,14 @@ def _demo(args: argparse.Namespace) -> int:
         if log_path and len(variants) > 1 and i > 0:
             log_path = log_path.replace(".mcap", "") + "_norc.mcap"
         run_cfg = _variant_cfg(args, cfg, rc)
-        rec = _open_recorder(log_path, run_cfg)
+        from companion.demo import DEFAULT_PARAMS_FILE
+        rec = _open_recorder(log_path, run_cfg, lockstep=True, metadata={
+            "command": "demo", "seed": opts.seed, "slope_roll_deg": opts.slope_roll_deg,
+            "slope_pitch_deg": opts.slope_pitch_deg, "height_m": opts.height_m,
+            "mismatch": opts.mismatch, "wind_m_s": opts.wind_m_s, "gust_m_s": opts.gust_m_s,
+            "latency_ms": opts.latency_ms, "rc_enabled": rc, "start": opts.start,
+            "vehicle": "paper airframe (m 1.6 kg, l 0.28 m)"},
+            params_files=[str(DEFAULT_PARAMS_FILE)])
         try:
             res = asyncio.run(run_lockstep(run_cfg, opts, recorder=rec))
         finally:

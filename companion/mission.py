@@ -343,7 +343,7 @@ class Mission:
 
     async def _hand_over(self, reason: str) -> None:
         """Give the vehicle to PX4 if it is in the air and we were flying it."""
-        self.core.command("abort", self.clock.now_ns(), reason=reason)
+        self._command("abort", reason=reason)
         await self._stop_loop()
         st = self.link.status
         if st is None or not st.armed:

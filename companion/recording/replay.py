@@ -1,0 +1,1078 @@
+"""Read a recorded MCAP log (also a truncated one) and re-drive a fresh :class:`FlightCore` with it.
+
+``companion replay LOG.mcap`` rebuilds the configuration from the log's ``config_json`` metadata,
+creates a new :class:`~companion.core.FlightCore` and re-issues, in log order, every recorded
+``/core/sample``, ``/core/command`` and ``/core/tick`` call. Each tick's setpoint is compared with
+the recorded ``/control/setpoint`` of the same ``t_ns``. With no overrides a lockstep run replays
+bit-identically (``max_setpoint_abs_diff == 0.0``). With ``--set key=value`` / ``--config FILE`` it
+is a what-if run: same inputs, changed configuration; the report says how the setpoints and the
+predicted touchdown (reference vs estimate at the last landing tick) change. The replay is open
+loop: the recorded vehicle motion is fed in, so it does not react to the changed setpoints.
+
+Reading is robust to a log cut short by a crash (no summary, no footer, a partial last chunk): the
+readable chunks are used and a notice says so. A missing, empty or foreign file, or a log without
+the replay topics, raises :class:`ReplayError` with a one-line message.
+"""
+
+from __future__ import annotations
+
+import argparse
+import bisect
+import copy
+import dataclasses
+import io
+import json
+import math
+import struct
+import sys
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from mcap.data_stream import ReadDataStream
+from mcap.records import Attachment, Header, Metadata
+
+from companion.errors import CompanionError, ConfigError
+
+__all__ = ["ReplayError", "RecordedRun", "ReplayReport", "read_log", "replay", "build_config",
+           "reference_key", "recorded_touchdown",
+           "main_replay", "main_report", "REPLAY_INPUT_TOPICS", "REPLAY_KEEP_TOPICS", "SETPOINT_FIELDS"]
+
+REPLAY_INPUT_TOPICS = ("/core/sample", "/core/command", "/core/tick")
+#: other topics a replay reads (recorded touchdown, drop count); ``read_log(keep_topics=...)``
+REPLAY_KEEP_TOPICS = ("/estimate", "/control/diag", "/recorder/stats")
+SETPOINT_FIELDS = ("roll_rate_rad_s", "pitch_rate_rad_s", "yaw_rate_rad_s", "thrust_norm")
+
+_MAGIC = b"\x89MCAP0\r\n"
+_OP_HEADER, _OP_FOOTER, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x01, 0x02, 0x04, 0x05, 0x06
+_OP_ATTACHMENT, _OP_METADATA, _OP_DATA_END = 0x09, 0x0C, 0x0F
+_MSG_HEAD = struct.Struct("<HIQQ")     # channel_id, sequence, log_time, publish_time
+_CHUNK_HEAD = struct.Struct("<QQQI")   # message start/end time, uncompressed size, crc
+_U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
+_OPLEN = struct.Struct("<BQ")
+
+CALL_SAMPLE, CALL_COMMAND, CALL_TICK = 0, 1, 2
+#: seconds between two progress lines of a long replay
+PROGRESS_INTERVAL_S = 1.0
+_H_IGNORE, _H_SAMPLE, _H_COMMAND, _H_TICK, _H_SETPOINT, _H_RAW = range(6)
+
+
+class ReplayError(CompanionError):
+    """The log cannot be replayed (missing, empty, not MCAP, or without the needed topics)."""
+
+
+# ============================================================================ reading
+@dataclass
+class RecordedRun:
+    """What :func:`read_log` found in a log.
+
+    ``calls`` are the recorded FlightCore calls in log order: ``(CALL_SAMPLE, t_ns, sample)``,
+    ``(CALL_COMMAND, t_ns, (name, args))``, ``(CALL_TICK, t_ns, None)``. ``setpoints`` maps a tick
+    ``t_ns`` to the recorded ``(roll_rate, pitch_rate, yaw_rate, thrust, phase)`` (a list, in case a
+    deadline repeats). Other topics are kept undecoded; :meth:`messages` decodes one on demand.
+    """
+
+    path: Path
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    attachments: dict[str, tuple[str, bytes]] = field(default_factory=dict)
+    topic_counts: dict[str, int] = field(default_factory=dict)
+    calls: list[tuple[int, int, Any]] = field(default_factory=list)
+    setpoints: dict[int, list[tuple]] = field(default_factory=dict)
+    truncated: bool = False
+    notice: str | None = None
+    t_first_ns: int | None = None
+    t_last_ns: int | None = None
+    bad_samples: int = 0
+    library: str = ""
+    _raw: dict[str, list[tuple[int, bytes]]] = field(default_factory=dict, repr=False)
+    _decoded: dict[str, list[tuple[int, dict[str, Any]]]] = field(default_factory=dict, repr=False)
+
+    @property
+    def duration_s(self) -> float:
+        if self.t_first_ns is None or self.t_last_ns is None:
+            return 0.0
+        return (self.t_last_ns - self.t_first_ns) * 1e-9
+
+    @property
+    def topics(self) -> list[str]:
+        return sorted(self.topic_counts)
+
+    def has_topic(self, topic: str) -> bool:
+        return self.topic_counts.get(topic, 0) > 0
+
+    def messages(self, topic: str) -> list[tuple[int, dict[str, Any]]]:
+        """``[(log_time_ns, fields), ...]`` of a non-input topic, in log order (decoded once)."""
+        got = self._decoded.get(topic)
+        if got is None:
+            got = []
+            for t, data in self._raw.get(topic, ()):
+                try:
+                    got.append((t, _restore_nonfinite(json.loads(data))))
+                except (ValueError, UnicodeDecodeError):
+                    continue
+            self._decoded[topic] = got
+        return got
+
+    def message_at(self, topic: str, t_ns: int) -> dict[str, Any] | None:
+        """The last message of ``topic`` logged at exactly ``t_ns`` (undecoded search), or None."""
+        raw = self._raw.get(topic)
+        if not raw:
+            return None
+        i = bisect.bisect_right(raw, t_ns, key=lambda r: r[0]) - 1
+        if i >= 0 and raw[i][0] == t_ns:
+            try:
+                return _restore_nonfinite(json.loads(raw[i][1]))
+            except ValueError:
+                return None
+        return None
+
+    def series(self, topic: str, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """``(t_s, values)`` of one numeric field of a topic (missing/None/non-numeric → NaN)."""
+        msgs = self.messages(topic)
+        t = np.fromiter((m[0] for m in msgs), dtype=float, count=len(msgs)) * 1e-9
+        v = np.fromiter((_num(m[1].get(name)) for m in msgs), dtype=float, count=len(msgs))
+        return t, v
+
+    def fields(self, topic: str) -> list[str]:
+        """Field names seen on a topic (in first-seen order)."""
+        seen: dict[str, None] = {}
+        for _, m in self.messages(topic):
+            for k in m:
+                seen.setdefault(k, None)
+        return list(seen)
+
+    @property
+    def rc_enabled(self) -> bool | None:
+        v = self.metadata.get("config_json", {}).get("rc_enabled")
+        if v is None:
+            return None
+        return str(v).strip().lower() in ("true", "1", "yes")
+
+    @property
+    def ticks(self) -> int:
+        return sum(1 for c in self.calls if c[0] == CALL_TICK)
+
+    @property
+    def recorder_dropped(self) -> int | None:
+        """Messages the recorder dropped during the run (queue full), or None if not recorded."""
+        v = self.metadata.get("recorder_stats", {}).get("dropped")
+        if v is None:
+            stats = self.messages("/recorder/stats")
+            v = stats[-1][1].get("dropped") if stats else None
+        try:
+            return None if v is None else int(v)
+        except (TypeError, ValueError):
+            return None
+
+
+def _num(v: Any) -> float:
+    if isinstance(v, bool):
+        return float(v)
+    if isinstance(v, (int, float)):
+        return float(v)
+    return math.nan
+
+
+def _restore_nonfinite(d: dict[str, Any]) -> dict[str, Any]:
+    """Undo the recorder's NaN/Inf mapping: ``_nonfinite`` lists where ``±inf`` was (``a=inf;b.2=-inf``)."""
+    spec = d.pop("_nonfinite", None) if isinstance(d, dict) else None
+    if not spec:
+        return d
+    for item in str(spec).split(";"):
+        path, _, val = item.partition("=")
+        x = math.inf if val == "inf" else (-math.inf if val == "-inf" else math.nan)
+        parts = path.split(".")
+        node: Any = d
+        try:
+            for p in parts[:-1]:
+                node = node[int(p)] if isinstance(node, list) else node[p]
+            last = parts[-1]
+            if isinstance(node, list):
+                node[int(last)] = x
+            else:
+                node[last] = x
+        except (KeyError, IndexError, ValueError, TypeError):
+            continue
+    return d
+
+
+def _sample_builders() -> dict[str, Any]:
+    """kind name -> function(fields dict) -> dataclass instance, for every dataclass in companion.types.
+
+    Values keep the type they were logged with (an int stays an int), so the rebuilt samples are
+    the ones the core saw; ``null`` becomes NaN and lists become tuples.
+    """
+    from companion import types as t
+    out: dict[str, Any] = {}
+    nan = math.nan
+    for name in dir(t):
+        cls = getattr(t, name)
+        if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)) or cls.__module__ != t.__name__:
+            continue
+        names = tuple(f.name for f in dataclasses.fields(cls) if f.init)
+
+        def build(d: dict[str, Any], cls=cls, names=names) -> Any:
+            try:
+                vals = [d[n] for n in names]
+            except KeyError:                      # an older/newer log: defaults (or TypeError) decide
+                return cls(**{n: d[n] for n in names if n in d})
+            for i, v in enumerate(vals):
+                if v is None:
+                    vals[i] = nan
+                elif type(v) is list:
+                    vals[i] = tuple(v) if None not in v else tuple(nan if x is None else x for x in v)
+            return cls(*vals)
+        out[name] = build
+    return out
+
+
+def _read_str(buf: bytes, off: int) -> tuple[str, int]:
+    (n,) = _U32.unpack_from(buf, off)
+    off += 4
+    return buf[off:off + n].decode("utf-8", "replace"), off + n
+
+
+class _Scanner:
+    """Walks MCAP records (top level and inside chunks) into a RecordedRun.
+
+    A hand-written record walk instead of ``mcap.stream_reader.StreamReader``: the same records,
+    but message indexes are skipped unparsed and messages of unneeded channels cost one dict
+    lookup, which makes reading ~2x faster. Like the StreamReader recovery loop it stops at the
+    first incomplete record, so a crash-truncated file yields every complete chunk.
+    """
+
+    def __init__(self, run: RecordedRun, keep: Any) -> None:
+        self.run = run
+        self.keep = keep                   # topic -> bool: store the raw payload
+        self.handlers: dict[int, int] = {}
+        self.topic_of: dict[int, str] = {}
+        self.counts: dict[int, int] = {}
+        self.builders = _sample_builders()
+        self.n_messages = 0
+        self.t_min: int | None = None
+        self.t_max: int | None = None
+        self._loads = json.JSONDecoder().decode
+
+    def channel(self, cid: int, topic: str, encoding: str) -> None:
+        if cid in self.handlers:
+            return
+        self.topic_of[cid] = topic
+        self.counts.setdefault(cid, 0)
+        h = {"/core/sample": _H_SAMPLE, "/core/command": _H_COMMAND, "/core/tick": _H_TICK,
+             "/control/setpoint": _H_SETPOINT}.get(topic)
+        if h is None:
+            h = _H_RAW if self.keep(topic) else _H_IGNORE
+            if h == _H_RAW:
+                self.run._raw.setdefault(topic, [])
+        elif encoding != "json":
+            raise ReplayError(f"{self.run.path}: topic {topic} is {encoding!r}-encoded, expected json "
+                              "(not a slope-lander companion log?)")
+        self.handlers[cid] = h
+
+    def _times(self, t_lo: int, t_hi: int) -> None:
+        if self.t_min is None or t_lo < self.t_min:
+            self.t_min = t_lo
+        if self.t_max is None or t_hi > self.t_max:
+            self.t_max = t_hi
+
+    def message(self, cid: int, log_time: int, data: bytes) -> None:
+        """One top-level (unchunked) message."""
+        h = self.handlers.get(cid)
+        self.counts[cid] = self.counts.get(cid, 0) + 1
+        self.n_messages += 1
+        self._times(log_time, log_time)
+        if h is None or h == _H_IGNORE:     # (None: message before its channel)
+            return
+        if h == _H_RAW:
+            self.run._raw.setdefault(self.topic_of[cid], []).append((log_time, data))
+            return
+        self.decode(h, log_time, data)
+
+    def decode(self, h: int, log_time: int, data: bytes) -> None:
+        """A replay-input or setpoint message."""
+        try:
+            d = self._loads(data.decode())
+        except (ValueError, UnicodeDecodeError):
+            self.run.bad_samples += 1
+            return
+        self.use(h, log_time, d)
+
+    def decode_batch(self, batch: list[tuple[int, int, bytes]]) -> None:
+        """Decode many messages with one ``json.loads`` (per-call overhead is half the cost).
+
+        ``/core/tick`` payloads (``{"t_ns":N}``) are parsed without JSON; order is kept.
+        """
+        try:
+            objs = self._loads("[" + b",".join(b[2] for b in batch if b[0] != _H_TICK).decode() + "]")
+        except (ValueError, UnicodeDecodeError):
+            objs = None
+        if objs is None or len(objs) != sum(1 for b in batch if b[0] != _H_TICK):
+            for h, t, data in batch:
+                self.decode(h, t, data)
+            return
+        use, calls = self.use, self.run.calls
+        it = iter(objs)
+        for h, t, data in batch:
+            if h == _H_TICK:
+                if data[:8] == b'{"t_ns":' and data[-1:] == b"}":
+                    try:
+                        calls.append((CALL_TICK, int(data[8:-1]), None))
+                        continue
+                    except ValueError:
+                        pass
+                self.decode(h, t, data)
+            else:
+                use(h, t, next(it))
+
+    def use(self, h: int, log_time: int, d: Any) -> None:
+        run = self.run
+        if not isinstance(d, dict):
+            run.bad_samples += 1
+            return
+        if h == _H_SAMPLE:
+            if "_nonfinite" in d:
+                _restore_nonfinite(d)
+            b = self.builders.get(d.get("kind"))
+            if b is None:
+                run.bad_samples += 1
+                return
+            try:
+                run.calls.append((CALL_SAMPLE, log_time, b(d)))
+            except (TypeError, ValueError):
+                run.bad_samples += 1
+        elif h == _H_TICK:
+            t = d.get("t_ns", log_time)
+            run.calls.append((CALL_TICK, t if isinstance(t, int) else log_time, None))
+        elif h == _H_SETPOINT:
+            if "_nonfinite" in d:
+                _restore_nonfinite(d)
+            g = d.get
+            sp = (g("roll_rate_rad_s"), g("pitch_rate_rad_s"), g("yaw_rate_rad_s"), g("thrust_norm"),
+                  g("phase"))
+            if not all(type(v) is float for v in sp[:4]):
+                sp = tuple(_num(v) for v in sp[:4]) + (sp[4],)
+            lst = run.setpoints.get(log_time)
+            if lst is None:
+                run.setpoints[log_time] = [sp]
+            else:
+                lst.append(sp)
+        elif h == _H_COMMAND:
+            args = d.get("args") or "{}"
+            try:
+                args = json.loads(args) if isinstance(args, str) else dict(args)
+            except (ValueError, TypeError):
+                args = {}
+            run.calls.append((CALL_COMMAND, log_time, (str(d.get("name")), args)))
+
+    def records(self, buf: bytes | memoryview, off: int, n: int, top: bool) -> tuple[int, bool]:
+        """Walk records in ``buf[off:n]``; returns (offset reached, data end seen).
+
+        Raises ValueError if a record runs past ``n`` (inside a chunk: a damaged chunk). The
+        replay inputs and setpoints found are decoded together at the end (one JSON call).
+        """
+        batch: list[tuple[int, int, bytes]] = []
+        add = batch.append
+        try:
+            if top:
+                return self._walk(buf, off, n, top, add)
+            self._walk_chunk(buf, n, add)
+            return n, False
+        finally:
+            if batch:
+                self.decode_batch(batch)
+
+    def _walk_chunk(self, buf: bytes, n: int, add: Any) -> None:
+        """The hot loop: records of one decompressed chunk (messages, channels, schemas)."""
+        unpack_oplen, unpack_head = _OPLEN.unpack_from, _MSG_HEAD.unpack_from
+        handlers, counts, raw = self.handlers, self.counts, self.run._raw
+        topic_of = self.topic_of
+        off = 0
+        while off + 9 <= n:
+            op, length = unpack_oplen(buf, off)
+            body = off + 9
+            off = body + length
+            if off > n:
+                raise ValueError("record runs past the end of its chunk")
+            if op == _OP_MESSAGE:
+                cid, _seq, log_time, _pub = unpack_head(buf, body)
+                h = handlers.get(cid)
+                if h == _H_IGNORE:
+                    counts[cid] += 1
+                elif h == _H_RAW:
+                    counts[cid] += 1
+                    raw[topic_of[cid]].append((log_time, buf[body + 22:off]))
+                elif h is None:                 # before its channel record: count only
+                    counts[cid] = counts.get(cid, 0) + 1
+                else:
+                    counts[cid] += 1
+                    add((h, log_time, buf[body + 22:off]))
+            elif op == _OP_CHANNEL:
+                self._channel_record(buf, body)
+
+    def _walk(self, buf: bytes | memoryview, off: int, n: int, top: bool, add: Any) -> tuple[int, bool]:
+        unpack_oplen, unpack_head = _OPLEN.unpack_from, _MSG_HEAD.unpack_from
+        handlers, counts, raw = self.handlers, self.counts, self.run._raw
+        topic_of = self.topic_of
+        while off + 9 <= n:
+            op, length = unpack_oplen(buf, off)
+            body = off + 9
+            end = body + length
+            if end > n:
+                if top:
+                    return off, False
+                raise ValueError("record runs past the end of its chunk")
+            if op == _OP_MESSAGE and not top:
+                cid, _seq, log_time, _pub = unpack_head(buf, body)
+                h = handlers.get(cid)
+                if h is None:                   # before its channel record: count only
+                    counts[cid] = counts.get(cid, 0) + 1
+                else:
+                    counts[cid] += 1
+                    if h == _H_RAW:
+                        raw.setdefault(topic_of[cid], []).append((log_time, buf[body + 22:end]))
+                    elif h != _H_IGNORE:
+                        add((h, log_time, buf[body + 22:end]))
+            elif op == _OP_MESSAGE:
+                cid, _seq, log_time, _pub = unpack_head(buf, body)
+                self.message(cid, log_time, bytes(buf[body + 22:end]))
+            elif op == _OP_CHUNK:
+                self._chunk(buf, body, end)
+            elif op == _OP_CHANNEL:
+                self._channel_record(buf, body)
+            elif top and op in (_OP_DATA_END, _OP_FOOTER):
+                return end, True
+            elif top and op == _OP_METADATA:
+                md = Metadata.read(ReadDataStream(io.BytesIO(bytes(buf[body:end]))))
+                self.run.metadata[md.name] = dict(md.metadata)
+            elif top and op == _OP_ATTACHMENT:
+                at = Attachment.read(ReadDataStream(io.BytesIO(bytes(buf[body:end]))))
+                self.run.attachments[at.name] = (at.media_type, at.data)
+            elif top and op == _OP_HEADER:
+                hd = Header.read(ReadDataStream(io.BytesIO(bytes(buf[body:end]))))
+                self.run.library = hd.library
+            off = end
+        return off, False
+
+    def _chunk(self, buf: bytes | memoryview, off: int, end: int) -> None:
+        t_start, t_end, usize, _crc = _CHUNK_HEAD.unpack_from(buf, off)
+        off += 28
+        comp, off = _read_str(buf, off)
+        (clen,) = _U64.unpack_from(buf, off)
+        off += 8
+        if off + clen > end:
+            raise ValueError("chunk data runs past its record")
+        data = _decompress(comp, bytes(buf[off:off + clen]), usize)
+        before = sum(self.counts.values())
+        self.records(data, 0, len(data), top=False)
+        got = sum(self.counts.values()) - before
+        if got:
+            self.n_messages += got
+            self._times(t_start, t_end)
+
+    def _channel_record(self, buf: bytes | memoryview, off: int) -> None:
+        (cid,) = _U16.unpack_from(buf, off)
+        off += 4                                  # id, schema id
+        topic, off = _read_str(buf, off)
+        enc, off = _read_str(buf, off)
+        self.channel(cid, topic, enc)
+
+
+def _decompress(comp: str, data: bytes, usize: int) -> bytes:
+    if comp == "":
+        return data
+    if comp == "zstd":
+        import zstandard
+        return zstandard.decompress(data, max_output_size=usize)
+    if comp == "lz4":
+        import lz4.frame
+        return lz4.frame.decompress(data)
+    raise ReplayError(f"unsupported chunk compression {comp!r}")
+
+
+def _default_keep(topic: str) -> bool:
+    return not (topic.startswith("/link/") or topic in ("/pose", "/tf"))
+
+
+def read_log(path: str | Path, *, keep_topics: Iterable[str] | None = None,
+             include_link: bool = False) -> RecordedRun:
+    """Read a companion MCAP log, tolerating a crash-truncated tail.
+
+    Parameters
+    ----------
+    path : str or Path
+    keep_topics : iterable of str, optional
+        Non-input topics to keep for :meth:`RecordedRun.messages` (default: every topic except
+        ``/link/*``, ``/pose``, ``/tf``). The replay inputs and ``/control/setpoint`` are always read.
+    include_link : bool
+        Also keep the ``/link/*`` topics.
+
+    Raises
+    ------
+    ReplayError
+        Missing, empty or non-MCAP file, or no readable message at all.
+    """
+    p = Path(path)
+    try:
+        size = p.stat().st_size
+    except FileNotFoundError:
+        raise ReplayError(f"log file {p} not found") from None
+    except OSError as exc:
+        raise ReplayError(f"cannot read log file {p}: {exc.strerror or exc}") from None
+    if p.is_dir():
+        raise ReplayError(f"{p} is a directory, expected an .mcap log file")
+    if size == 0:
+        raise ReplayError(f"{p} is empty (0 bytes): not an MCAP log")
+    if keep_topics is not None:
+        wanted = set(keep_topics)
+
+        def keep(t: str) -> bool:
+            return t in wanted or (include_link and t.startswith("/link/"))
+    else:
+        def keep(t: str) -> bool:
+            return _default_keep(t) or (include_link and t.startswith("/link/"))
+
+    run = RecordedRun(path=p)
+    sc = _Scanner(run, keep)
+    complete = False
+    error: str | None = None
+    try:
+        with open(p, "rb") as f:
+            buf = f.read()
+    except OSError as exc:
+        raise ReplayError(f"cannot read log file {p}: {exc.strerror or exc}") from None
+    if not buf.startswith(_MAGIC):
+        raise ReplayError(f"{p} is not an MCAP file (bad magic bytes)")
+    try:
+        off, complete = sc.records(buf, len(_MAGIC), len(buf), top=True)
+        if not complete and off < len(buf):
+            error = f"incomplete record at byte {off} of {len(buf)}"
+    except ReplayError:
+        raise
+    except Exception as exc:  # noqa: BLE001 (zstd/lz4/struct errors: a damaged tail; keep what was read)
+        error = f"{type(exc).__name__}: {exc}"
+    run.topic_counts = {sc.topic_of.get(cid, f"<channel {cid}>"): n for cid, n in sc.counts.items() if n}
+    run.t_first_ns, run.t_last_ns = sc.t_min, sc.t_max
+    if not complete:
+        run.truncated = True
+        if sc.n_messages == 0:
+            raise ReplayError(f"{p}: no readable message (truncated or damaged MCAP: {error or 'no data'})")
+        run.notice = f"log truncated after {run.duration_s:.1f} s; replaying the readable part"
+    return run
+
+
+# ============================================================================ config
+def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
+    node = data
+    parts = key.split(".")
+    for part in parts[:-1]:
+        nxt = node.setdefault(part, {})
+        if not isinstance(nxt, dict):
+            raise ConfigError(f"override {key}: {part} is not a table")
+        node = nxt
+    node[parts[-1]] = value
+
+
+def _merge(dst: dict[str, Any], src: dict[str, Any]) -> None:
+    for k, v in src.items():
+        if isinstance(v, dict) and isinstance(dst.get(k), dict):
+            _merge(dst[k], v)
+        else:
+            dst[k] = v
+
+
+def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(d, dict):
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            out.update(_flat(v, f"{prefix}.{k}" if prefix else str(k)))
+        return out
+    return {prefix: d}
+
+
+def build_config(run: RecordedRun, overrides: dict[str, Any] | None = None,
+                 config_file: str | Path | None = None) -> tuple[Any, bool, list[str]]:
+    """``(AppConfig, rc_enabled, changed keys)`` for a replay of ``run``.
+
+    The recorded ``config_json`` is the base; ``config_file`` (TOML) is merged over it (so a file
+    with just ``[controller]`` changes is a what-if), then the dotted ``overrides``. The special
+    override ``rc_enabled`` (true/false) switches the robust compensator.
+    """
+    from companion.config import AppConfig, from_dict, to_dict
+    meta = run.metadata.get("config_json")
+    if meta is not None and "config" in meta:
+        try:
+            base = json.loads(meta["config"])
+        except ValueError as exc:
+            raise ReplayError(f"{run.path}: config_json metadata is not JSON ({exc})") from None
+    elif config_file is not None:
+        base = {}
+    else:
+        raise ReplayError(f"{run.path}: no config_json metadata in the log "
+                          "(not recorded by companion fly/demo?); pass --config FILE")
+    data = copy.deepcopy(base)
+    if config_file is not None:
+        cp = Path(config_file)
+        try:
+            _merge(data, tomllib.loads(cp.read_text()))
+        except FileNotFoundError:
+            raise ConfigError(f"config file {cp} not found") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config file {cp}: {exc}") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"config file {cp}: not UTF-8 text") from None
+    ov = dict(overrides or {})
+    rec_rc = run.rc_enabled
+    rc = True if rec_rc is None else rec_rc
+    changed: list[str] = []
+    if "rc_enabled" in ov:
+        v = ov.pop("rc_enabled")
+        if isinstance(v, str):
+            v = v.strip().lower() in ("true", "1", "yes", "on")
+        if not isinstance(v, bool):
+            raise ConfigError(f"rc_enabled = {v!r}: expected true or false")
+        if v != rc:
+            changed.append("rc_enabled")
+        rc = v
+    for k, v in ov.items():
+        _set_dotted(data, k, v)
+    cfg = from_dict(AppConfig, data)
+    try:
+        base_flat = _flat(to_dict(from_dict(AppConfig, base))) if base else {}
+    except ConfigError:
+        base_flat = {}
+    new_flat = _flat(to_dict(cfg))
+    for k, v in new_flat.items():
+        old = base_flat.get(k, _MISSING)
+        same = old == v or (isinstance(v, float) and isinstance(old, float) and v != v and old != old)
+        if not same:
+            changed.append(k)
+    return cfg, rc, changed
+
+
+_MISSING = object()
+
+
+# ============================================================================ replay
+@dataclass
+class ReplayReport:
+    """Outcome of :func:`replay`. :meth:`to_dict` is the ``--json`` object."""
+
+    ticks: int = 0
+    compared_ticks: int = 0
+    max_setpoint_abs_diff: float = 0.0
+    field_max_abs_diff: dict[str, float] = field(default_factory=dict)
+    field_rms_diff: dict[str, float] = field(default_factory=dict)
+    differing_ticks: int = 0
+    first_difference_t_s: float | None = None
+    missing_setpoints: int = 0      # recorded a setpoint, the replay produced none
+    extra_setpoints: int = 0        # the replay produced a setpoint where none was recorded
+    phase_mismatches: int = 0
+    identical: bool = False
+    what_if: bool = False
+    changed_keys: list[str] = field(default_factory=list)
+    rc_enabled: bool = True
+    truncated: bool = False
+    notice: str | None = None
+    samples: int = 0
+    commands: int = 0
+    command_errors: list[str] = field(default_factory=list)
+    bad_samples: int = 0
+    recorder_dropped: int | None = None
+    same_code: bool | None = None   # companion sources identical to the recording's (None: unknown)
+    final_phase: str | None = None
+    fault: str | None = None
+    recorded_touchdown: dict[str, Any] = field(default_factory=dict)
+    replayed_touchdown: dict[str, Any] = field(default_factory=dict)
+    touchdown_change: dict[str, Any] = field(default_factory=dict)
+    flight_s: float = 0.0
+    wall_s: float = 0.0
+    rtf: float = 0.0
+    trace: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "trace"}
+        return _json_safe(d)
+
+
+def _json_safe(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {str(k): _json_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_safe(x) for x in v]
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, (np.floating, np.integer)):
+        return _json_safe(v.item())
+    return v
+
+
+def reference_key(names: Iterable[str], channel: str) -> str | None:
+    """Name of the reference field of ``channel`` among ``/control/diag`` field names.
+
+    The controller writes ``y_ref_<channel>`` (height m; roll, pitch, yaw rad); ``ref_height_m`` /
+    ``ref_<channel>_rad`` are accepted too.
+    """
+    names = set(names)
+    unit = "m" if channel == "height" else "rad"
+    for k in (f"y_ref_{channel}", f"ref_{channel}_{unit}", f"y_ref.{channel}"):
+        if k in names:
+            return k
+    return None
+
+
+def _touchdown(t_ns: int | None, est: dict[str, Any] | None, diag: dict[str, Any] | None,
+               t0_s: float | None, tf_s: float | None) -> dict[str, Any]:
+    """Predicted touchdown at the last landing tick: estimate vs reference per channel."""
+    out: dict[str, Any] = {"t0_s": t0_s, "tf_s": tf_s,
+                           "last_landing_tick_s": None if t_ns is None else t_ns * 1e-9}
+    if est is None:
+        return out
+    diag = diag or {}
+    for ch, est_key, ref_name in (("height", "height_m", "ref_height_m"),
+                                  ("roll", "roll_rad", "ref_roll_rad"),
+                                  ("pitch", "pitch_rad", "ref_pitch_rad")):
+        e = _num(est.get(est_key))
+        rk = reference_key(diag, ch)
+        r = _num(diag.get(rk)) if rk else math.nan
+        ref_key = ref_name
+        out[est_key] = e
+        out[ref_key] = r
+        unit = "m" if ch == "height" else "rad"
+        out[f"{ch}_error_{unit}"] = e - r if math.isfinite(e) and math.isfinite(r) else None
+    out["vz_up_m_s"] = _num(est.get("vz_up_m_s"))
+    return out
+
+
+def _estimate_dict(e: Any) -> dict[str, Any]:
+    return {"height_m": e.height_m, "roll_rad": e.roll_rad, "pitch_rad": e.pitch_rad,
+            "vz_up_m_s": e.vz_up_m_s}
+
+
+class _Progress:
+    def __init__(self, total: int, enabled: bool, stream: Any = None) -> None:
+        self.total = max(1, total)
+        self.enabled = enabled
+        self.stream = stream or sys.stderr
+        self.t0 = time.monotonic()
+        self.last = self.t0
+        self.shown = False
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+
+    def update(self, done: int) -> None:
+        now = time.monotonic()
+        if now - self.last < PROGRESS_INTERVAL_S:
+            return
+        self.last = now
+        self.shown = True
+        end = "\r" if self.tty else "\n"
+        print(f"replay: {100.0 * done / self.total:5.1f}% ({done}/{self.total} calls)", end=end,
+              file=self.stream, flush=True)
+
+    def finish(self) -> None:
+        if self.enabled and self.shown:
+            print(f"replay: 100.0% ({self.total}/{self.total} calls)", file=self.stream, flush=True)
+
+
+def replay(run: RecordedRun, config_overrides: dict[str, Any] | None = None, *,
+           config_file: str | Path | None = None, progress: bool = False) -> ReplayReport:
+    """Re-drive a fresh FlightCore with the recorded calls and compare the setpoints.
+
+    Parameters
+    ----------
+    run : RecordedRun
+        From :func:`read_log`.
+    config_overrides : dict, optional
+        Dotted keys (``{"controller.rc_f_roll": 30}``) applied over the recorded configuration;
+        ``rc_enabled`` switches the robust compensator. Any change makes this a what-if run.
+    config_file : path, optional
+        TOML merged over the recorded configuration before the overrides.
+    progress : bool
+        Print a rate-limited ``%`` line on stderr.
+
+    Raises
+    ------
+    ReplayError
+        No replay inputs in the log, or the core cannot be built.
+    ConfigError
+        A bad override or config file.
+    """
+    from companion.core import FlightCore, Phase
+
+    if not any(c[0] == CALL_TICK for c in run.calls):
+        present = ", ".join(run.topics[:8]) or "none"
+        raise ReplayError(f"{run.path}: no /core/tick messages to replay (topics: {present})")
+    cfg, rc, changed = build_config(run, config_overrides, config_file)
+    try:
+        core = FlightCore(cfg, rc_enabled=rc)
+    except ImportError as exc:
+        raise ReplayError(f"cannot build the flight core: {exc}") from None
+    calls = run.calls
+    if run.truncated:
+        # the last tick's outputs may be cut off mid-way: replay up to the tick before it
+        last = max(i for i, c in enumerate(calls) if c[0] == CALL_TICK)
+        calls = calls[:last]
+    rep = ReplayReport(what_if=bool(changed), changed_keys=changed, rc_enabled=rc,
+                       truncated=run.truncated, notice=run.notice, bad_samples=run.bad_samples,
+                       recorder_dropped=run.recorder_dropped, same_code=same_code(run))
+    recorded = run.setpoints
+    used: dict[int, int] = {}
+    nf = len(SETPOINT_FIELDS)
+    fmax = [0.0] * nf
+    fsq = [0.0] * nf
+    t_list: list[float] = []
+    sp_rep: list[tuple] = []
+    sp_rec: list[tuple] = []
+    nan4 = (math.nan,) * nf
+    last_landing: tuple[int, Any] | None = None    # (t_ns, TickResult): diag flattened once, at the end
+    landing = Phase.LANDING
+    prog = _Progress(len(calls), progress)
+    on_sample, tick, command = core.on_sample, core.tick, core.command
+    wall0 = time.perf_counter()
+    first_tick_ns: int | None = None
+    last_tick_ns: int | None = None
+    for i, (code, t_ns, payload) in enumerate(calls):
+        if code == CALL_SAMPLE:
+            on_sample(payload, t_ns)
+            rep.samples += 1
+            continue
+        if code == CALL_COMMAND:
+            name, args = payload
+            rep.commands += 1
+            try:
+                command(name, t_ns, **args)
+            except (RuntimeError, ValueError, TypeError) as exc:
+                rep.command_errors.append(f"{name} at {t_ns * 1e-9:.3f} s: {exc}")
+            continue
+        # tick
+        if first_tick_ns is None:
+            first_tick_ns = t_ns
+        last_tick_ns = t_ns
+        res = tick(t_ns)
+        rep.ticks += 1
+        if progress and (rep.ticks & 1023) == 0:
+            prog.update(i)
+        rl = recorded.get(t_ns)
+        rec_sp = None
+        if rl:
+            k = used.get(t_ns, 0)
+            if k < len(rl):
+                rec_sp = rl[k]
+                used[t_ns] = k + 1
+        sp = res.setpoint
+        if res.phase is landing and res.estimate is not None:
+            last_landing = (t_ns, res)
+        if sp is None:
+            if rec_sp is not None:
+                rep.missing_setpoints += 1
+            continue
+        vals = (sp.roll_rate_rad_s, sp.pitch_rate_rad_s, sp.yaw_rate_rad_s, sp.thrust_norm)
+        t_list.append(t_ns * 1e-9)
+        sp_rep.append(vals)
+        if rec_sp is None:
+            rep.extra_setpoints += 1
+            sp_rec.append(nan4)
+            continue
+        sp_rec.append(rec_sp[:nf])
+        rep.compared_ticks += 1
+        if rec_sp[nf] is not None and rec_sp[nf] != res.phase.value:
+            rep.phase_mismatches += 1
+        any_diff = False
+        for j in range(nf):
+            a, b = vals[j], rec_sp[j]
+            d = a - b
+            if d != 0.0:
+                if d != d:                                   # NaN involved
+                    d = 0.0 if (a != a and b != b) else math.inf
+                else:
+                    d = abs(d)
+                if d > 0.0:
+                    any_diff = True
+                    if d > fmax[j]:
+                        fmax[j] = d
+                    fsq[j] += d * d
+        if any_diff:
+            rep.differing_ticks += 1
+            if rep.first_difference_t_s is None:
+                rep.first_difference_t_s = t_ns * 1e-9
+    rep.wall_s = time.perf_counter() - wall0
+    prog.finish()
+    rep.field_max_abs_diff = dict(zip(SETPOINT_FIELDS, fmax))
+    n = max(1, rep.compared_ticks)
+    rep.field_rms_diff = {k: math.sqrt(s / n) for k, s in zip(SETPOINT_FIELDS, fsq)}
+    rep.max_setpoint_abs_diff = max(fmax) if fmax else 0.0
+    rep.identical = (rep.max_setpoint_abs_diff == 0.0 and rep.missing_setpoints == 0
+                     and rep.extra_setpoints == 0 and rep.phase_mismatches == 0)
+    rep.final_phase = core.phase.value
+    rep.fault = core.fault
+    if first_tick_ns is not None and last_tick_ns is not None:
+        rep.flight_s = (last_tick_ns - first_tick_ns) * 1e-9
+    rep.rtf = rep.flight_s / rep.wall_s if rep.wall_s > 0 else math.inf
+    rep.trace = {"t_s": np.asarray(t_list, dtype=float),
+                 "replayed": np.asarray(sp_rep, dtype=float).reshape(-1, nf),
+                 "recorded": np.asarray(sp_rec, dtype=float).reshape(-1, nf)}
+    # predicted touchdown, replayed and recorded
+    if last_landing is not None:
+        t_ns, res = last_landing
+        rep.replayed_touchdown = _touchdown(t_ns, _estimate_dict(res.estimate), res.diag,
+                                            core.t0_s, core.tf_s)
+    else:
+        rep.replayed_touchdown = _touchdown(None, None, None, core.t0_s, core.tf_s)
+    rep.recorded_touchdown = recorded_touchdown(run)
+    rep.touchdown_change = {}
+    for k, v in rep.replayed_touchdown.items():
+        o = rep.recorded_touchdown.get(k)
+        if isinstance(v, (int, float)) and isinstance(o, (int, float)) and math.isfinite(v - o):
+            rep.touchdown_change[k] = v - o
+    return rep
+
+
+def same_code(run: RecordedRun) -> bool | None:
+    """Whether the running ``companion`` sources are those the log was recorded with."""
+    rec = run.metadata.get("run", {}).get("source_sha256")
+    if not rec:
+        return None
+    from companion.recording.mcap_recorder import source_digest
+    return source_digest() == rec
+
+
+def recorded_touchdown(run: RecordedRun) -> dict[str, Any]:
+    """The predicted touchdown of the recorded run (last tick whose setpoint phase was landing)."""
+    t_land = None
+    for t_ns in sorted(run.setpoints):
+        if any(sp[-1] == "landing" for sp in run.setpoints[t_ns]):
+            t_land = t_ns
+    t0 = next((c[1] * 1e-9 for c in run.calls if c[0] == CALL_COMMAND and c[2][0] == "land"), None)
+    tf = None
+    if t0 is not None:
+        try:
+            dur = json.loads(run.metadata["config_json"]["config"])["mission"]["landing_duration_s"]
+            tf = t0 + float(dur)
+        except (KeyError, ValueError, TypeError):
+            tf = None
+    if t_land is None:
+        return _touchdown(None, None, None, t0, tf)
+    return _touchdown(t_land, run.message_at("/estimate", t_land), run.message_at("/control/diag", t_land),
+                      t0, tf)
+
+
+# ============================================================================ CLI entry points
+class _ArgError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:    # one line, no usage dump, no SystemExit
+        raise _ArgError(message)
+
+
+def _fmt(v: Any, scale: float = 1.0, spec: str = ".6g") -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "—"
+    return format(v * scale, spec)
+
+
+def _print_human(rep: ReplayReport, run: RecordedRun) -> None:
+    print(f"replayed {rep.ticks} ticks ({rep.samples} samples, {rep.commands} commands) of "
+          f"{rep.flight_s:.1f} s of flight in {rep.wall_s:.2f} s ({rep.rtf:.0f}x real time)")
+    if rep.what_if:
+        print(f"what-if: changed {', '.join(rep.changed_keys)} (open loop: the recorded motion is fed in)")
+    if rep.identical:
+        print(f"setpoints: bit-identical on all {rep.compared_ticks} compared ticks "
+              f"(max |diff| = {rep.max_setpoint_abs_diff!r})")
+    else:
+        if rep.same_code is False and not rep.what_if:
+            print("note: the companion sources changed since this log was recorded "
+                  "(source_sha256 differs): differences may come from the code, not the run")
+        print(f"setpoints: {rep.differing_ticks} of {rep.compared_ticks} compared ticks differ"
+              + (f", first at {rep.first_difference_t_s:.3f} s" if rep.first_difference_t_s is not None else ""))
+        print(f"  {'field':<18} {'max |diff|':>12} {'rms diff':>12}")
+        for k in SETPOINT_FIELDS:
+            print(f"  {k:<18} {_fmt(rep.field_max_abs_diff.get(k)):>12} {_fmt(rep.field_rms_diff.get(k)):>12}")
+        if rep.missing_setpoints or rep.extra_setpoints or rep.phase_mismatches:
+            print(f"  setpoints recorded but not replayed: {rep.missing_setpoints}; replayed but not "
+                  f"recorded: {rep.extra_setpoints}; phase mismatches: {rep.phase_mismatches}")
+    a, b = rep.recorded_touchdown, rep.replayed_touchdown
+    if a.get("last_landing_tick_s") is not None or b.get("last_landing_tick_s") is not None:
+        print("predicted touchdown (last landing tick)   recorded      replayed")
+        for key, label, scale, unit in (("tf_s", "tf", 1.0, "s"),
+                                        ("height_m", "height estimate", 1e3, "mm"),
+                                        ("ref_height_m", "height reference", 1e3, "mm"),
+                                        ("height_error_m", "height error", 1e3, "mm"),
+                                        ("roll_rad", "roll estimate", 180 / math.pi, "deg"),
+                                        ("ref_roll_rad", "roll reference", 180 / math.pi, "deg"),
+                                        ("roll_error_rad", "roll error", 180 / math.pi, "deg"),
+                                        ("pitch_error_rad", "pitch error", 180 / math.pi, "deg")):
+            print(f"  {label + ' (' + unit + ')':<38} {_fmt(a.get(key), scale, '.4f'):>10}    "
+                  f"{_fmt(b.get(key), scale, '.4f'):>10}")
+    print(f"final phase: {rep.final_phase}" + (f" (fault: {rep.fault})" if rep.fault else ""))
+    for e in rep.command_errors[:5]:
+        print(f"command error: {e}")
+
+
+def main_replay(argv: list[str] | None = None) -> int:
+    """``companion replay LOG.mcap [--config FILE] [--set key=value ...] [--json]``."""
+    from companion.config import parse_override
+    ap = _Parser(prog="companion replay", description=__doc__,
+                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("log_file", metavar="LOG.mcap")
+    ap.add_argument("--config", metavar="FILE", help="TOML merged over the recorded configuration")
+    ap.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                    help="override one recorded config value (what-if); rc_enabled=false switches RC off")
+    ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+    ap.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
+    try:
+        args = ap.parse_args(argv)
+        overrides = dict(parse_override(s) for s in args.set)
+        run = read_log(args.log_file, keep_topics=REPLAY_KEEP_TOPICS)
+        if run.notice:
+            print(f"companion replay: {run.notice}", file=sys.stderr)
+        if run.recorder_dropped:
+            print(f"companion replay: warning: the recorder dropped {run.recorder_dropped} messages "
+                  "during the run (queue full); the replay may diverge where inputs are missing",
+                  file=sys.stderr)
+        rep = replay(run, overrides, config_file=args.config, progress=not args.no_progress)
+    except _ArgError as exc:
+        print(f"companion replay: {exc}", file=sys.stderr)
+        return 2
+    except SystemExit as exc:          # --help
+        return int(exc.code or 0)
+    except CompanionError as exc:
+        print(f"companion replay: {exc}", file=sys.stderr)
+        return 2
+    _print_human(rep, run)
+    if args.json:
+        print(json.dumps(rep.to_dict()))
+    return 0
+
+
+def main_report(argv: list[str] | None = None) -> int:
+    """``companion report LOG.mcap --out DIR``: PNG figures + summary.md."""
+    ap = _Parser(prog="companion report", description="Figures and a Markdown summary from an MCAP log.")
+    ap.add_argument("log_file", metavar="LOG.mcap")
+    ap.add_argument("--out", metavar="DIR", required=True, help="output directory (created)")
+    ap.add_argument("--no-replay", action="store_true", help="do not replay the log for the summary")
+    try:
+        args = ap.parse_args(argv)
+        from companion.recording.report import make_report
+        run = read_log(args.log_file)
+        if run.notice:
+            print(f"companion report: {run.notice}", file=sys.stderr)
+        paths = make_report(run, args.out, do_replay=not args.no_replay)
+    except _ArgError as exc:
+        print(f"companion report: {exc}", file=sys.stderr)
+        return 2
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    except CompanionError as exc:
+        print(f"companion report: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"companion report: cannot write to {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    for p in paths:
+        print(p)
+    return 0
