@@ -1,0 +1,47 @@
+"""`companion fly --takeover` in real time over UDP against a separately started `sitl` process,
+as a user runs it (both link backends); the SITL's ground truth comes from `sitl --result`."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import subprocess
+import sys
+import time
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+PARAMS = ROOT / "firmware_params" / "slope_lander_all.params"
+
+
+@pytest.mark.realtime
+@pytest.mark.slow
+@pytest.mark.parametrize("backend,instance", [("pymavlink", 4), ("mavsdk", 6)])
+def test_fly_takeover_lands_in_real_time_over_udp(tmp_path, backend, instance):
+    # Both processes run in real time on a shared 2-core machine: under load (load average > 3
+    # seen here) the SITL process itself was starved for ~100 ms, which the default 0.1 s
+    # staleness failsafe rightly catches; widened here because the gap is the test bench's.
+    extra = ["--set", "failsafe.stale_telemetry_s=0.3"]
+    result = tmp_path / "result.json"
+    log = tmp_path / "flight.mcap"
+    sitl = subprocess.Popen([sys.executable, "-m", "sitl", "--start", "hover", "--height", "1",
+                             "--slope-roll-deg", "10", "--instance", str(instance), "--no-gcs",
+                             "--params", str(PARAMS), "--result", str(result), "--duration", "60"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(1.0)
+        fly = subprocess.run([sys.executable, "-m", "companion", "fly", "--takeover",
+                              "--connect", f"udpin://0.0.0.0:{14540 + instance}", "--backend", backend,
+                              "--slope-roll-deg", "10", "--log", str(log), *extra],
+                             capture_output=True, text=True, timeout=60)
+        assert fly.returncode == 0, fly.stderr[-2000:]
+        assert "landed and disarmed" in fly.stdout
+    finally:
+        sitl.terminate()
+        sitl.wait(timeout=10)
+    truth = json.loads(result.read_text())
+    assert truth["touchdown_time_s"] is not None
+    assert not truth["tipped"] and truth["on_patch"]
+    assert truth["attitude_error_rad"] < 0.02
+    assert log.stat().st_size > 10_000
