@@ -24,7 +24,13 @@ sys.path.insert(0, str(HERE))
 def discover() -> dict[str, object]:
     groups = {}
     for path in sorted(HERE.glob("bench_*.py")):
-        mod = importlib.import_module(path.stem)
+        try:
+            mod = importlib.import_module(path.stem)
+        except Exception as exc:  # a broken module is reported, the others still run
+            print(f"{path.name}: cannot import: {type(exc).__name__}: {exc}", file=sys.stderr)
+            continue
+        if not hasattr(mod, "GROUP") or not hasattr(mod, "run"):
+            continue   # a helper script, not a group
         groups[mod.GROUP] = mod
     return groups
 

@@ -66,6 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--no-rc", action="store_true", help="disable the robust compensator (paper comparison)")
     fly.add_argument("--skip-param-check", action="store_true",
                      help="do not check the PX4 parameters the controller relies on (not for real flights)")
+    fly.add_argument("--signing-key", metavar="FILE",
+                     help="MAVLink 2 signing: FILE holds the 32-byte secret as 64 hex digits (mode 600); "
+                          "sign everything sent, drop unsigned / wrongly signed / replayed input")
     _add_common_config(fly)
 
     demo = sub.add_parser("demo", help="land on the built-in SITL in lockstep (the README's first command)")
@@ -82,9 +85,14 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--gust", type=float, default=0.0, help="gust standard deviation (m/s)")
     demo.add_argument("--latency-ms", type=float, default=10.0, help="companion -> PX4 link latency")
     demo.add_argument("--json", action="store_true", help="print the figures as one JSON object on the last line")
+    demo.add_argument("--campaign-run", metavar="SEED:INDEX",
+                      help="replay run INDEX of `companion campaign --seed SEED` bit for bit")
+    demo.add_argument("--envelope", metavar="FILE", help="with --campaign-run: the campaign's envelope file")
     demo.add_argument("--seeds", type=int, metavar="N",
                       help="run N seeds (from --seed) per variant and print the mean of every figure "
                            "(|error| means for the signed touchdown errors); no log")
+    demo.add_argument("--signing-key", metavar="FILE",
+                      help="run the lockstep link MAVLink-2-signed with this key file (64 hex digits, mode 600)")
     _add_common_config(demo)
 
     rp = sub.add_parser("replay", help="re-run estimator and controller on a recorded MCAP log")
@@ -125,12 +133,16 @@ async def _fly(args: argparse.Namespace) -> int:
         extra["link.backend"] = args.backend
     cfg = _load_cfg(args, extra)
     clock = MonotonicClock()
+    signing_kw: dict[str, Any] = {}
+    if args.signing_key:
+        from companion.link.signing import signing_from_file
+        signing_kw["signing"] = signing_from_file(args.signing_key, backend=cfg.link.backend)
     rec = _open_recorder(args.log, cfg, metadata={
         "command": "fly", "url": cfg.link.url, "backend": cfg.link.backend,
         "slope_roll_deg": cfg.slope.roll_deg, "slope_pitch_deg": cfg.slope.pitch_deg,
         "takeover": args.takeover, "rc_enabled": not args.no_rc})
     link = open_link(cfg.link.url, backend=cfg.link.backend, clock=clock,
-                     sysid=cfg.link.sysid, compid=cfg.link.compid)
+                     sysid=cfg.link.sysid, compid=cfg.link.compid, **signing_kw)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     mission = Mission(cfg, link, clock, recorder=rec, rc_enabled=not args.no_rc, stop=stop)
@@ -235,6 +247,8 @@ def _demo_table(rows: list[tuple[str, dict[str, Any]]]) -> str:
 def _demo(args: argparse.Namespace) -> int:
     from companion.demo import DemoOptions, run_lockstep
 
+    if args.campaign_run:
+        return _demo_campaign_run(args)
     cfg = _load_cfg(args)
     variants = [("RC on", True), ("RC off", False)] if args.compare else [
         ("RC off" if args.no_rc else "RC on", not args.no_rc)]
@@ -260,7 +274,14 @@ def _demo(args: argparse.Namespace) -> int:
             "vehicle": "paper airframe (m 1.6 kg, l 0.28 m)"},
             params_files=[str(DEFAULT_PARAMS_FILE)])
         try:
-            res = asyncio.run(run_lockstep(run_cfg, opts, recorder=rec))
+            if args.signing_key:
+                from companion.demo import LockstepRun
+                from companion.link.signing import apply_lockstep_signing, load_key_file
+                lockstep = LockstepRun(run_cfg, opts, rec)
+                apply_lockstep_signing(lockstep, load_key_file(args.signing_key))
+                res = asyncio.run(lockstep.run())
+            else:
+                res = asyncio.run(run_lockstep(run_cfg, opts, recorder=rec))
         finally:
             rec.close()
         rows.append((name, res.metrics))
@@ -278,6 +299,28 @@ def _demo(args: argparse.Namespace) -> int:
             out["no_rc"] = rows[1][1]
         print(json.dumps(_json_safe(out)))
     return EXIT_OK if all_ok else EXIT_FAILSAFE
+
+
+def _demo_campaign_run(args: argparse.Namespace) -> int:
+    """Re-fly one campaign landing from (campaign seed, run index): same conditions, same result."""
+    from companion.campaign import code_changed_since, demo_options_for, load_envelope, parse_campaign_run
+    seed, index = parse_campaign_run(args.campaign_run)
+    warn = code_changed_since(load_envelope(args.envelope))
+    if warn:
+        print(f"warning: {warn}", file=sys.stderr)
+    overrides, spec = demo_options_for(seed, index, args.envelope, rc=not args.no_rc)
+    cfg = _load_cfg(args, overrides)
+    rec = _open_recorder(args.log, cfg, lockstep=True,
+                         metadata={"command": "demo --campaign-run", "campaign_run": args.campaign_run})
+    try:
+        res = asyncio.run(spec.run(cfg, rec))
+    finally:
+        rec.close()
+    print(f"slope-lander demo: campaign run {args.campaign_run}")
+    print(_demo_table([("run", res.metrics)]))
+    if args.json:
+        print(json.dumps(_json_safe(res.metrics)))
+    return EXIT_OK if res.mission.ok else EXIT_FAILSAFE
 
 
 def _variant_cfg(args: argparse.Namespace, cfg, rc: bool):
@@ -348,6 +391,11 @@ async def _params(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["campaign"]:
+        # the campaign has its own parser (argparse's REMAINDER would not take leading options)
+        from companion.campaign import main_campaign
+        return main_campaign(argv[1:])
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=getattr(args, "log_level", "WARNING"),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -358,13 +406,10 @@ def main(argv: list[str] | None = None) -> int:
             return _demo(args)
         if args.cmd == "replay":
             from companion.recording.replay import main_replay
-            return main_replay(sys.argv[2:] if argv is None else argv[1:])
+            return main_replay(argv[1:])
         if args.cmd == "report":
             from companion.recording.replay import main_report
-            return main_report(sys.argv[2:] if argv is None else argv[1:])
-        if args.cmd == "campaign":
-            from companion.campaign import main_campaign
-            return main_campaign(args.rest)
+            return main_report(argv[1:])
         if args.cmd == "params":
             return asyncio.run(_params(args))
         if args.cmd == "config":

@@ -1,0 +1,314 @@
+"""The campaign's envelope (TOML) and the seeded draw of one run's conditions.
+
+An envelope file has two tables (see ``envelope.toml`` beside this module, the defaults):
+
+* ``[run]``: ``max_sim_s`` -- simulated-time limit of one landing;
+* ``[conditions]``: ``name = [low, high]`` (uniform on the closed range) or ``name = value``
+  (fixed), for every name in :data:`CONDITIONS`; a name left out keeps its default range.
+
+Determinism. Run ``index`` of a campaign with seed ``seed`` draws condition ``name`` from its own
+generator, ``numpy.random.default_rng(SeedSequence([seed, index, crc32(name)]))``, and the
+simulation's own seed (disturbances, sensor noise) from ``SeedSequence([seed, index])``. So the
+conditions depend only on ``(seed, index, envelope)``; fixing or re-ranging one condition (a
+``--sweep``) leaves every other draw unchanged (common random numbers).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import tomllib
+import zlib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.errors import ConfigError
+
+DEFAULT_ENVELOPE_NAME = "envelope.toml"
+
+# name -> (hard lower limit, hard upper limit): what the SITL and the companion accept at all.
+CONDITIONS: dict[str, tuple[float, float]] = {
+    "slope_roll_deg": (-30.0, 30.0),        # deg (companion SlopeConfig limit)
+    "slope_pitch_deg": (-30.0, 30.0),       # deg
+    "mass_factor": (0.2, 5.0),              # -
+    "inertia_x_factor": (0.2, 5.0),         # -
+    "inertia_y_factor": (0.2, 5.0),         # -
+    "inertia_z_factor": (0.2, 5.0),         # -
+    "thrust_coeff_factor": (0.2, 5.0),      # -
+    "com_offset_m": (0.0, 0.1),             # m
+    "com_offset_dir_deg": (-360.0, 720.0),  # deg
+    "wind_speed_m_s": (0.0, 20.0),          # m/s
+    "wind_dir_deg": (-360.0, 720.0),        # deg
+    "gust_std_m_s": (0.0, 10.0),            # m/s
+    "noise_scale": (0.0, 20.0),             # -
+    "latency_ms": (0.0, 500.0),             # ms
+    "start_height_m": (0.3, 5.0),           # m (companion mission takeover limits)
+    "start_roll_deg": (-30.0, 30.0),        # deg
+    "start_pitch_deg": (-30.0, 30.0),       # deg
+    "start_rate_p_rad_s": (-5.0, 5.0),      # rad/s
+    "start_rate_q_rad_s": (-5.0, 5.0),      # rad/s
+    "start_rate_r_rad_s": (-5.0, 5.0),      # rad/s
+    "yaw_misalignment_deg": (-180.0, 180.0),  # deg
+}
+
+
+@dataclass(frozen=True, slots=True)
+class Conditions:
+    """One run's sampled conditions (units in the names; see ``envelope.toml`` for their meaning)."""
+
+    slope_roll_deg: float
+    slope_pitch_deg: float
+    mass_factor: float
+    inertia_x_factor: float
+    inertia_y_factor: float
+    inertia_z_factor: float
+    thrust_coeff_factor: float
+    com_offset_m: float
+    com_offset_dir_deg: float
+    wind_speed_m_s: float
+    wind_dir_deg: float
+    gust_std_m_s: float
+    noise_scale: float
+    latency_ms: float
+    start_height_m: float
+    start_roll_deg: float
+    start_pitch_deg: float
+    start_rate_p_rad_s: float
+    start_rate_q_rad_s: float
+    start_rate_r_rad_s: float
+    yaw_misalignment_deg: float
+    sim_seed: int                            # the simulation's generator seed (disturbances, noise)
+
+    def as_dict(self) -> dict[str, float | int]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    @property
+    def slope_inclination_deg(self) -> float:
+        """Angle between the patch's normal and the vertical (deg)."""
+        phi, theta = math.radians(self.slope_roll_deg), math.radians(self.slope_pitch_deg)
+        return math.degrees(math.acos(max(-1.0, min(1.0, math.cos(phi) * math.cos(theta)))))
+
+
+assert tuple(CONDITIONS) == tuple(f.name for f in dataclasses.fields(Conditions))[:-1]
+
+
+@dataclass(frozen=True)
+class Envelope:
+    """Ranges of the sampled conditions and the per-run limits.
+
+    Parameters
+    ----------
+    ranges : tuple of (name, low, high)
+        One entry per name in :data:`CONDITIONS`, in that order; ``low == high`` is a fixed value.
+    max_sim_s : float
+        Simulated-time limit of one landing, s.
+    source : str
+        Where it came from (a path, or ``"<default>"``), for the summary.
+    code_fingerprint : str, optional
+        ``[provenance] code_fingerprint`` of a campaign's written envelope: a replay warns when the
+        code differs (then it cannot be bit for bit). Does not affect the draws.
+    """
+
+    ranges: tuple[tuple[str, float, float], ...]
+    max_sim_s: float = 40.0
+    source: str = "<default>"
+    code_fingerprint: str | None = None   # provenance: the code a campaign ran (see code_fingerprint())
+
+    def __post_init__(self) -> None:
+        names = tuple(r[0] for r in self.ranges)
+        if names != tuple(CONDITIONS):
+            raise ConfigError(f"envelope: expected the conditions {list(CONDITIONS)} in order, got {list(names)}")
+        for name, lo, hi in self.ranges:
+            lim_lo, lim_hi = CONDITIONS[name]
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                raise ConfigError(f"conditions.{name} = [{lo!r}, {hi!r}]: expected finite numbers")
+            if lo > hi:
+                raise ConfigError(f"conditions.{name} = [{lo!r}, {hi!r}]: low must be <= high")
+            if lo < lim_lo or hi > lim_hi:
+                raise ConfigError(f"conditions.{name} = [{lo!r}, {hi!r}]: allowed range [{lim_lo}, {lim_hi}]")
+        if not (math.isfinite(self.max_sim_s) and 5.0 <= self.max_sim_s <= 3600.0):
+            raise ConfigError(f"run.max_sim_s = {self.max_sim_s!r}: allowed range [5.0, 3600.0]")
+
+    def range_of(self, name: str) -> tuple[float, float]:
+        for n, lo, hi in self.ranges:
+            if n == name:
+                return lo, hi
+        raise KeyError(name)
+
+    def with_fixed(self, name: str, value: float) -> "Envelope":
+        """The same envelope with condition ``name`` fixed to ``value`` (a sweep variant)."""
+        if name not in CONDITIONS:
+            raise ConfigError(f"unknown condition {name!r}; known: {', '.join(CONDITIONS)}")
+        rng = tuple((n, float(value), float(value)) if n == name else (n, lo, hi) for n, lo, hi in self.ranges)
+        return dataclasses.replace(self, ranges=rng, source=f"{self.source} with {name}={value:g}")
+
+    def to_toml(self) -> str:
+        """TOML text that :func:`load_envelope` reads back to an equal envelope (source aside)."""
+        out = [f"# companion campaign envelope (from {self.source})", "", "[run]",
+               f"max_sim_s = {self.max_sim_s!r}", "", "[conditions]"]
+        for name, lo, hi in self.ranges:
+            out.append(f"{name} = {lo!r}" if lo == hi else f"{name} = [{lo!r}, {hi!r}]")
+        if self.code_fingerprint:
+            out += ["", "[provenance]", f'code_fingerprint = "{self.code_fingerprint}"']
+        return "\n".join(out) + "\n"
+
+
+def _default_text() -> str:
+    return resources.files("companion.campaign").joinpath(DEFAULT_ENVELOPE_NAME).read_text()
+
+
+def parse_envelope(text: str, source: str = "<string>", base: Envelope | None = None) -> Envelope:
+    """Envelope from TOML text; names it does not give keep their values from ``base`` (default:
+    the shipped defaults).
+
+    Raises
+    ------
+    ConfigError
+        Bad TOML, an unknown table or key, a value that is not a number or a [low, high] pair, or
+        a range outside the condition's hard limits (the message names the key).
+    """
+    return _parse(_loads(text, source), source, default_envelope() if base is None else base)
+
+
+def _loads(text: str, source: str) -> dict[str, Any]:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"envelope {source}: {exc}") from None
+    unknown = sorted(set(data) - {"run", "conditions", "provenance"})
+    if unknown:
+        raise ConfigError(f"envelope {source}: unknown table(s) {', '.join(unknown)}; "
+                          f"allowed: conditions, run, provenance")
+    return data
+
+
+def _parse(data: dict[str, Any], source: str, base: Envelope | None) -> Envelope:
+    ranges: dict[str, tuple[float, float]] = {n: (lo, hi) for n, lo, hi in base.ranges} if base else {}
+    cond = data.get("conditions", {})
+    if not isinstance(cond, dict):
+        raise ConfigError(f"envelope {source}: conditions: expected a table")
+    for name, value in cond.items():
+        if name not in CONDITIONS:
+            raise ConfigError(f"envelope {source}: unknown condition {name!r}; known: {', '.join(CONDITIONS)}")
+        ranges[name] = _parse_range(f"conditions.{name}", value)
+    missing = [n for n in CONDITIONS if n not in ranges]
+    if missing:
+        raise ConfigError(f"envelope {source}: missing condition(s) {', '.join(missing)}")
+    run = data.get("run", {})
+    if not isinstance(run, dict):
+        raise ConfigError(f"envelope {source}: run: expected a table")
+    unknown = sorted(set(run) - {"max_sim_s"})
+    if unknown:
+        raise ConfigError(f"envelope {source}: unknown key(s) {', '.join(unknown)} in run; allowed: max_sim_s")
+    max_sim_s = run.get("max_sim_s", base.max_sim_s if base else 40.0)
+    if isinstance(max_sim_s, bool) or not isinstance(max_sim_s, (int, float)):
+        raise ConfigError(f"run.max_sim_s = {max_sim_s!r}: expected a number")
+    prov = data.get("provenance", {})
+    fp = prov.get("code_fingerprint") if isinstance(prov, dict) else None
+    if fp is not None and not isinstance(fp, str):
+        raise ConfigError(f"envelope {source}: provenance.code_fingerprint: expected a string")
+    return Envelope(tuple((n, *ranges[n]) for n in CONDITIONS), float(max_sim_s), source, fp)
+
+
+def _parse_range(key: str, value: Any) -> tuple[float, float]:
+    def num(v: Any) -> float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ConfigError(f"{key} = {value!r}: expected a number or [low, high]")
+        return float(v)
+    if isinstance(value, list):
+        if len(value) != 2:
+            raise ConfigError(f"{key}: expected [low, high], 2 values instead of {len(value)}")
+        return num(value[0]), num(value[1])
+    v = num(value)
+    return v, v
+
+
+@functools.lru_cache(maxsize=1)
+def default_envelope() -> Envelope:
+    """The shipped defaults (``companion/campaign/envelope.toml``)."""
+    return _parse(_loads(_default_text(), "<shipped default>"), "<default>", None)
+
+
+def load_envelope(path: str | Path | None) -> Envelope:
+    """Envelope file at ``path`` over the defaults, or the defaults for None.
+
+    Raises
+    ------
+    ConfigError
+        File missing or not UTF-8, or any error :func:`parse_envelope` raises.
+    """
+    if path is None:
+        return default_envelope()
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"envelope file {p} not found") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"envelope file {p}: not UTF-8 text") from None
+    return parse_envelope(text, str(p))
+
+
+def _stream(seed: int, index: int, name: str) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([seed, index, zlib.crc32(name.encode())]))
+
+
+def sim_seed_for(seed: int, index: int) -> int:
+    """Seed of run ``index``'s simulation generator (a uint32 from ``SeedSequence([seed, index])``)."""
+    return int(np.random.SeedSequence([seed, index]).generate_state(1, np.uint32)[0])
+
+
+def check_seed_index(seed: int, index: int) -> None:
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ConfigError(f"campaign seed = {seed!r}: expected an integer >= 0")
+    if isinstance(index, bool) or not isinstance(index, int) or index < 0:
+        raise ConfigError(f"run index = {index!r}: expected an integer >= 0")
+
+
+def sample_conditions(seed: int, index: int, envelope: Envelope) -> Conditions:
+    """Conditions of run ``index`` of the campaign with seed ``seed`` (pure; see the module docstring).
+
+    Raises
+    ------
+    ConfigError
+        ``seed`` or ``index`` is not an integer >= 0.
+    """
+    check_seed_index(seed, index)
+    vals: dict[str, Any] = {}
+    for name, lo, hi in envelope.ranges:
+        vals[name] = lo if lo == hi else float(_stream(seed, index, name).uniform(lo, hi))
+    return Conditions(**vals, sim_seed=sim_seed_for(seed, index))
+
+
+def code_fingerprint() -> str:
+    """SHA-256 (first 16 hex digits) over the source of the ``companion`` and ``sitl`` packages
+    (every ``*.py``, by relative path): equal fingerprints = the same landing code."""
+    import hashlib
+
+    import companion
+    import sitl
+    h = hashlib.sha256()
+    for pkg in (companion, sitl):
+        root = Path(pkg.__file__).resolve().parent
+        for f in sorted(root.rglob("*.py")):
+            h.update(str(f.relative_to(root.parent)).encode())
+            h.update(b"\0")
+            h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def code_changed_since(envelope: Envelope) -> str | None:
+    """A warning text if ``envelope`` records a campaign's code fingerprint that differs from this
+    code's (a replay then is not bit for bit), else None."""
+    if not envelope.code_fingerprint:
+        return None
+    now = code_fingerprint()
+    if now == envelope.code_fingerprint:
+        return None
+    return (f"the landing code changed since this campaign ran (code fingerprint {envelope.code_fingerprint} "
+            f"then, {now} now): the replay runs the same conditions but need not give the same figures")
