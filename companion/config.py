@@ -96,7 +96,7 @@ class MissionConfig:
 
     def __post_init__(self) -> None:
         _check_range("mission", self, "prestream_s", 1.0, 10.0)
-        _check_range("mission", self, "settle_s", 0.0, 30.0)
+        _check_range("mission", self, "settle_s", 0.0, 3600.0)
         _check_range("mission", self, "landing_duration_s", 0.5, 30.0)
         _check_range("mission", self, "min_start_height_m", 0.05, 10.0)
         _check_range("mission", self, "max_start_height_m", 0.1, 50.0)
