@@ -60,6 +60,13 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--gcs-port", type=int, default=14550, help="remote port of the GCS link")
     n.add_argument("--gcs-local-port", type=int, default=18570, help="local port of the GCS link")
     n.add_argument("--no-gcs", action="store_true", help="no GCS link")
+    s = ap.add_argument_group("MAVLink signing (PX4 MAV_SIGN_CFG)")
+    s.add_argument("--signing-key", metavar="FILE",
+                   help="32-byte secret as 64 hex digits (file mode 600): sign every frame and drop "
+                        "unsigned, wrongly signed or replayed input (except RADIO_STATUS, ADSB_VEHICLE, "
+                        "COLLISION, as PX4 does)")
+    s.add_argument("--allow-unsigned", action="store_true",
+                   help="with --signing-key: still sign, but accept unsigned input (MAV_SIGN_CFG 0)")
     return ap
 
 
@@ -106,8 +113,16 @@ def _make_sim(args):
                      start=args.start, start_height_m=args.height,
                      wind_ned_m_s=(args.wind, args.wind_east, 0.0), gust_std_m_s=args.gust)
     overrides = dict(_parse_param(p) for p in args.param)
+    key = None
+    if args.signing_key:
+        from companion.link.signing import load_key_file
+        key = load_key_file(args.signing_key)   # SigningKeyError (a ValueError) names the fix
+    elif args.allow_unsigned:
+        raise ValueError("--allow-unsigned needs --signing-key")
     return Simulation(SimConfig(plant=pc, seed=args.seed, latency_ms=args.latency_ms,
-                                params_file=args.params, param_overrides=overrides))
+                                params_file=args.params, param_overrides=overrides,
+                                signing_key=key, signing_require=not args.allow_unsigned,
+                                signing_clock="wall"))
 
 
 async def _serve(sim, args) -> None:

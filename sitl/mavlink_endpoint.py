@@ -38,6 +38,16 @@ Handled: HEARTBEAT (peer bookkeeping), SET_ATTITUDE_TARGET (MAV_FWDEXTSP, target
 addressed to us gets a COMMAND_ACK; NaN params = not given), PARAM_REQUEST_LIST / _READ / PARAM_SET
 (byte-wise INT32, PARAM_VALUE echo on every port), TIMESYNC (answered, tc1 in ns of sim time), PING.
 Messages for another system (or another component of ours) are ignored and counted.
+
+MAVLink 2 signing (:meth:`MavlinkEndpoint.enable_signing`, like PX4's ``MAV_SIGN_CFG``): every port
+signs what it sends with its own link id (its index: ``default`` 0, the next port 1, ...) and, when
+signing is required, drops every unsigned, wrongly signed or replayed frame before it is handled,
+except RADIO_STATUS, ADSB_VEHICLE and COLLISION (PX4's accept-unsigned list). Dropped frames are
+counted per port (``rx_sig_rejected`` and ``rx_sig_<reason>``). The secret is never logged.
+``Port.write(data, source)`` remembers where bytes came from (a datagram: a partial frame at its
+end is discarded instead of being joined to the next datagram); ``Port.on_accepted_source`` is called
+with the source of every chunk that held at least one accepted frame (the UDP front end follows
+only such sources, so a forged sender cannot redirect the telemetry).
 """
 
 from __future__ import annotations
@@ -69,6 +79,7 @@ EPOCH_US = 1_767_225_600_000_000  # 2026-01-01T00:00:00Z: SYSTEM_TIME = this + s
 MAX_STREAM_RATE_HZ = 1000.0
 _MAG_NED_GAUSS = (0.21, 0.0, 0.43)
 _PARAMS_PER_STEP = 8  # PARAM_VALUEs sent per physics step while answering PARAM_REQUEST_LIST
+MAX_RX_CHUNKS = 8192  # byte chunks queued per port before the oldest are dropped (a flood cannot grow memory)
 
 M = mavlink
 ONBOARD_RATES_HZ: dict[int, float] = {
@@ -146,17 +157,20 @@ class Port:
     link, one call per frame, as it is emitted.
     """
 
-    def __init__(self, endpoint: MavlinkEndpoint, name: str, mode: str) -> None:
+    def __init__(self, endpoint: MavlinkEndpoint, name: str, mode: str, link_id: int = 0) -> None:
         if mode not in ("onboard", "normal"):
             raise ValueError(f"port mode: expected 'onboard' or 'normal', got {mode!r}")
         self.name = name
         self.mode = mode
+        self.link_id = link_id
+        self.signing = None  # companion.link.signing.SigningState when signing is on
+        self.on_accepted_source: Callable[[Any], None] | None = None
         self._ep = endpoint
         self._rx = mavlink.MAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
         self._rx.robust_parsing = True
         self._tx = mavlink.MAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
         self._receiver: Callable[[bytes], None] | None = None
-        self._queue: collections.deque[tuple[float, bytes]] = collections.deque()
+        self._queue: collections.deque[tuple[float, bytes, Any]] = collections.deque()
         defaults = ONBOARD_RATES_HZ if mode == "onboard" else NORMAL_RATES_HZ
         self.default_rates_hz = dict(defaults)
         self._streams: dict[int, _Stream] = {}
@@ -169,10 +183,16 @@ class Port:
         self.stats = collections.Counter()
 
     # --- public API --------------------------------------------------------------------------
-    def write(self, data: bytes) -> None:
+    def write(self, data: bytes, source: Any = None) -> None:
+        """Bytes from the peer; ``source`` (e.g. a UDP address) is reported back through
+        :attr:`on_accepted_source` once a frame in them has been accepted."""
         if not data:
             return
-        self._queue.append((self._ep.now_s() + self._ep.latency_s, bytes(data)))
+        q = self._queue
+        if len(q) >= MAX_RX_CHUNKS:
+            q.popleft()
+            self.stats["rx_dropped_overflow"] += 1
+        q.append((self._ep.now_s() + self._ep.latency_s, bytes(data), source))
         self._ep.pending = True
 
     def set_receiver(self, fn: Callable[[bytes], None] | None) -> None:
@@ -199,6 +219,8 @@ class Port:
         tx = self._tx
         buf = msg.pack(tx)
         tx.seq = (tx.seq + 1) & 0xFF
+        if self.signing is not None:
+            buf = self.signing.sign_frame(buf, msg.crc_extra)
         self.stats["tx"] += 1
         try:
             fn(buf)
@@ -211,19 +233,47 @@ class Port:
         n = len(q)  # bytes written while we dispatch (a synchronous reply) wait for the next step
         while n and q[0][0] <= t_s + 1e-9:
             n -= 1
-            _, data = q.popleft()
+            _, data, source = q.popleft()
             self.stats["rx_bytes"] += len(data)
             try:
                 msgs = self._rx.parse_buffer(data)
             except Exception as exc:  # robust_parsing should prevent this; never let it through
                 self.stats["rx_parse_errors"] += 1
                 log.warning("port %s: parser error %s", self.name, exc)
-                self._rx = mavlink.MAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
-                self._rx.robust_parsing = True
+                self._new_parser()
                 continue
+            if source is not None and self._rx.buf_len():
+                # a datagram (source given) holds whole frames: a partial one at its end must not
+                # swallow the next datagram (a forger could otherwise null every genuine frame)
+                self.stats["rx_truncated_datagrams"] += 1
+                self._new_parser()
             if msgs:
+                accepted = False
+                sg = self.signing
                 for m in msgs:
+                    if sg is not None and m.get_msgId() >= 0 and not self._signature_ok(sg, m):
+                        continue
+                    accepted = accepted or m.get_msgId() >= 0
                     self._ep.handle(self, m)
+                if accepted and source is not None and self.on_accepted_source is not None:
+                    self.on_accepted_source(source)
+
+    def _new_parser(self) -> None:
+        self._rx = mavlink.MAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
+        self._rx.robust_parsing = True
+
+    def _signature_ok(self, sg, m) -> bool:
+        try:
+            raw = m.get_msgbuf()
+        except Exception:  # a message object without its frame: cannot be verified
+            raw = b""
+        if sg.accept(raw, m.get_msgId()):
+            return True
+        v = sg.last_reject[0].name.lower() if sg.last_reject else "unknown"
+        self.stats["rx_sig_rejected"] += 1
+        self.stats[f"rx_sig_{v}"] += 1
+        self._ep.stats["rx_sig_rejected"] += 1
+        return False
 
     def _emit(self, now_us: int) -> None:
         if now_us < self._next_due_us:
@@ -265,6 +315,7 @@ class MavlinkEndpoint:
         self.pending = False
         self.stats = collections.Counter()
         self._heartbeat_now = False
+        self._signing: tuple | None = None
         self._statustext_queue: list[tuple[int, str]] = []
         self._builders: dict[int, Callable[[], Any]] = {
             M.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
@@ -309,9 +360,35 @@ class MavlinkEndpoint:
     def add_port(self, name: str, mode: str = "onboard") -> Port:
         if name in self.ports:
             raise ValueError(f"port {name!r} exists already")
-        p = Port(self, name, mode)
+        p = Port(self, name, mode, link_id=len(self.ports))
         self.ports[name] = p
+        if self._signing is not None:
+            p.signing = self._new_signing_state(p.link_id)
         return p
+
+    def enable_signing(self, key, *, require: bool = True, now_ticks: Callable[[], int] | None = None) -> None:
+        """MAVLink 2 signing on every port (present and future), like PX4 with a key and
+        ``MAV_SIGN_CFG`` = 2 (``require``) or 0 (sign outgoing only, accept everything).
+
+        ``key`` is a :class:`companion.link.signing.SigningKey`; ``now_ticks`` gives the signing
+        timestamp (default: the wall clock).
+        """
+        from companion.link.signing import PX4_UNSIGNED_ALLOWED, SigningState  # only signing needs it
+
+        self._signing = (key, bool(require), now_ticks, SigningState, PX4_UNSIGNED_ALLOWED)
+        for p in self.ports.values():
+            p.signing = self._new_signing_state(p.link_id)
+        log.info("MAVLink signing on (key id %s, %s)", key.key_id,
+                 "unsigned input rejected except RADIO_STATUS/ADSB_VEHICLE/COLLISION" if require
+                 else "unsigned input accepted (MAV_SIGN_CFG 0)")
+
+    def _new_signing_state(self, link_id: int):
+        key, require, now_ticks, cls, allowed = self._signing
+        return cls(key, link_id, require=require, allow_unsigned=allowed, now_ticks=now_ticks)
+
+    @property
+    def signing_enabled(self) -> bool:
+        return self._signing is not None
 
     def deliver(self, t_s: float) -> None:
         """Hand every due incoming byte chunk to its port's parser and dispatch the messages."""

@@ -25,6 +25,7 @@ import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -48,7 +49,11 @@ _ATTITUDE_PERIOD_S = 0.004
 class SimConfig:
     """Everything a :class:`Simulation` needs.
 
-    ``param_overrides`` (name -> value) are applied after ``params_file``.
+    ``param_overrides`` (name -> value) are applied after ``params_file``. ``signing_key`` (a
+    :class:`companion.link.signing.SigningKey`) switches MAVLink 2 signing on for every port:
+    ``signing_require`` drops unsigned / wrongly signed / replayed input (PX4 ``MAV_SIGN_CFG`` 2),
+    ``signing_clock`` is ``"sim"`` (timestamps from simulated time: deterministic, for lockstep)
+    or ``"wall"`` (real time, for the UDP server).
     """
 
     plant: PlantConfig = field(default_factory=PlantConfig)
@@ -57,8 +62,13 @@ class SimConfig:
     params_file: str | None = None
     physics_dt_s: float = 0.001
     param_overrides: dict = field(default_factory=dict)
+    signing_key: Any = None
+    signing_require: bool = True
+    signing_clock: str = "sim"
 
     def __post_init__(self) -> None:
+        if self.signing_clock not in ("sim", "wall"):
+            raise ValueError(f"signing_clock: expected 'sim' or 'wall', got {self.signing_clock!r}")
         if not (math.isfinite(self.latency_ms) and self.latency_ms >= 0):
             raise ValueError(f"latency_ms: expected a finite value >= 0, got {self.latency_ms!r}")
         if not (math.isfinite(self.physics_dt_s) and 0 < self.physics_dt_s <= 0.01):
@@ -131,6 +141,27 @@ class Simulation:
         self._airborne = not any(self.plant.legs_in_contact())
         self.touchdown_t_s: float | None = None
         self._touchdown_callbacks: list[Callable[[Simulation], None]] = []
+        if cfg.signing_key is not None:
+            self.enable_signing(cfg.signing_key, require=cfg.signing_require, clock=cfg.signing_clock)
+
+    def enable_signing(self, key, *, require: bool = True, clock: str = "sim") -> None:
+        """MAVLink 2 signing on every port (see :meth:`MavlinkEndpoint.enable_signing`).
+
+        ``clock="sim"``: signing timestamps = SYSTEM_TIME's epoch + simulated time (deterministic;
+        the lockstep companion must use the same, see ``companion.link.signing.apply_lockstep_signing``);
+        ``"wall"``: the wall clock (real-time UDP runs).
+        """
+        from companion.link.signing import unix_ns_to_ticks
+
+        if clock == "sim":
+            from sitl.mavlink_endpoint import EPOCH_US
+            base = unix_ns_to_ticks(EPOCH_US * 1000)
+            now_ticks = lambda: base + self.t_us // 10  # noqa: E731
+        elif clock == "wall":
+            now_ticks = None
+        else:
+            raise ValueError(f"clock: expected 'sim' or 'wall', got {clock!r}")
+        self.endpoint.enable_signing(key, require=require, now_ticks=now_ticks)
 
     # ------------------------------------------------------------------ setup
     def _make_allocator(self) -> Allocator:

@@ -1,7 +1,11 @@
 """Real-time UDP front end of the SITL, laid out like PX4 SITL's MAVLink links.
 
 Per link: bind a local UDP port, send every frame of one :class:`sitl.sim.Port` to a remote
-address, and switch the remote to whoever last sent us a datagram (PX4 does the same). Defaults
+address, and switch the remote to the source of the last datagram that held an *accepted* MAVLink
+frame (CRC-valid; with signing on, also validly signed and not replayed), so that garbage or a
+forged sender on the same port cannot redirect the telemetry. (PX4 itself locks onto the first
+partner of a UDP link; following the last authenticated one also lets a restarted companion on a
+new port reconnect.) Defaults
 (instance 0, as PX4 SITL): the Onboard/API link sends from 14580 to 127.0.0.1:14540 (MAVSDK /
 companion, ``udpin://0.0.0.0:14540``), the Normal/GCS link from 18570 to 127.0.0.1:14550 (QGC).
 Sockets get a 4 MB receive buffer (bursts of setpoints are otherwise dropped by the kernel) and no
@@ -74,10 +78,13 @@ class UdpLink:
 
     def on_datagram(self, data: bytes, addr) -> None:
         self.rx_datagrams += 1
+        self.port.write(data, (addr[0], addr[1]))
+
+    def on_accepted_source(self, addr) -> None:
+        """A datagram from ``addr`` held an accepted frame: reply there from now on."""
         if addr != self.remote:
             log.info("link %s: peer is now %s:%d", self.spec.name, addr[0], addr[1])
-            self.remote = (addr[0], addr[1])
-        self.port.write(data)
+            self.remote = addr
 
     def send(self, frame: bytes) -> None:
         tr = self.transport
@@ -136,6 +143,7 @@ class UdpServer:
                     raise
                 await loop.create_datagram_endpoint(lambda link=link: _Protocol(link), sock=sock)
                 port.set_receiver(link.send)
+                port.on_accepted_source = link.on_accepted_source
                 self.links.append(link)
                 log.info("link %s: udp %s:%d -> %s:%d (%s)", spec.name, self.bind_host,
                          spec.local_port, self.remote_host, spec.remote_port, spec.mode)
@@ -150,6 +158,7 @@ class UdpServer:
     def close(self) -> None:
         for link in self.links:
             link.port.set_receiver(None)
+            link.port.on_accepted_source = None
             if link.transport is not None:
                 link.transport.close()
         self.links.clear()

@@ -13,6 +13,12 @@ CRC (with the message's CRC_EXTRA) matches are handed to ``MAVLink.decode``. Err
 Parameter values (PARAM_VALUE / PARAM_SET ``param_value``) are exposed as their raw 4 payload bytes
 so that PX4's byte-wise INT32 encoding round-trips exactly (going through a Python float would
 quiet signalling-NaN bit patterns, i.e. corrupt some negative integers).
+
+MAVLink 2 signing (optional, ``signing=`` a :class:`companion.link.signing.SigningState`): every
+frame we encode is signed; every CRC-valid frame we decode is checked (signature, per-stream
+timestamp) and dropped unless the state's policy accepts it (counted in
+:attr:`CodecStats.rejected_signature` and in the state's own ``stats``). Without ``signing`` a
+signed frame is decoded without checking its signature.
 """
 
 from __future__ import annotations
@@ -58,6 +64,7 @@ class CodecStats:
     garbage_bytes: int = 0      # bytes skipped outside valid frames (incl. start bytes of bad frames)
     tx_frames: int = 0
     tx_bytes: int = 0
+    rejected_signature: int = 0  # CRC-valid frames dropped by the signing policy (see SigningState.stats)
 
 
 class MavlinkCodec:
@@ -70,9 +77,12 @@ class MavlinkCodec:
         MAV_COMP_ID_ONBOARD_COMPUTER (191).
     dialect : module, optional
         A generated pymavlink v20 dialect module (default ``pymavlink.dialects.v20.common``).
+    signing : SigningState, optional
+        Sign what we send and check what we receive (see the module docstring).
     """
 
-    def __init__(self, sysid: int = 1, compid: int = 191, *, dialect: ModuleType = _common) -> None:
+    def __init__(self, sysid: int = 1, compid: int = 191, *, dialect: ModuleType = _common,
+                 signing: Any = None) -> None:
         for name, v in (("sysid", sysid), ("compid", compid)):
             if not 0 <= v <= 255:
                 raise ValueError(f"{name} must be in 0..255, got {v}")
@@ -82,6 +92,7 @@ class MavlinkCodec:
         self._map: dict[int, Any] = dialect.mavlink_map
         self._x25crc = dialect.x25crc
         self._buf = bytearray()
+        self.signing = signing     # SigningState or None; never given to pymavlink (see signing.py)
 
     @property
     def sysid(self) -> int:
@@ -151,9 +162,11 @@ class MavlinkCodec:
                 msg_id = buf[pos + 5]
             if msg_id not in mmap:
                 # Cannot check the CRC without CRC_EXTRA. Trust the length only if another frame
-                # (or the end of the data) follows it, else treat the marker as noise.
+                # (or the end of the data) follows it and no CRC-valid known frame starts inside
+                # it (else a garbage header could swallow real frames), else treat it as noise.
                 end = pos + flen
-                if end == n or buf[end] == STX_V2 or buf[end] == STX_V1:
+                if (end == n or buf[end] == STX_V2 or buf[end] == STX_V1) and \
+                        not self._known_frame_inside(buf, pos + 1, end):
                     st.unknown_frames += 1
                     pos = end
                 else:
@@ -167,11 +180,39 @@ class MavlinkCodec:
                 st.garbage_bytes += 1
                 pos += 1
                 continue
+            sg = self.signing
+            if sg is not None and not sg.accept(buf[pos:pos + flen], msg_id):
+                st.rejected_signature += 1    # a complete, CRC-valid frame: skip all of it
+                pos += flen
+                continue
             st.rx_frames += 1
             out.append(msg)
             pos += flen
         self._buf = buf[pos:] if pos < n else bytearray()
         return out
+
+    def _known_frame_inside(self, buf: bytearray, start: int, end: int) -> bool:
+        """Whether a complete, CRC-valid frame of a known message starts in ``buf[start:end]``."""
+        n = len(buf)
+        m = _MARKERS.search(buf, start, end)
+        while m is not None:
+            i = m.start()
+            if buf[i] == STX_V2:
+                ok = i + 10 <= n and not buf[i + 2] & ~_IFLAG_SIGNED
+                flen = 12 + buf[i + 1] + (_SIGNATURE_LEN if ok and buf[i + 2] & _IFLAG_SIGNED else 0) if ok else 0
+                mid = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16) if ok else -1
+            else:
+                ok = i + 6 <= n
+                flen = 8 + buf[i + 1] if ok else 0
+                mid = buf[i + 5] if ok else -1
+            if ok and mid in self._map and i + flen <= n:
+                try:
+                    self.mav.decode(bytearray(buf[i:i + flen]))
+                    return True
+                except Exception:  # not a frame after all
+                    pass
+            m = _MARKERS.search(buf, i + 1, end)
+        return False
 
     def reset(self) -> None:
         """Drop any partial frame kept from earlier calls."""
@@ -185,6 +226,8 @@ class MavlinkCodec:
     def encode(self, msg: Any) -> bytes:
         """Pack a pymavlink message as our component (MAVLink 2); advances the sequence number."""
         frame = msg.pack(self.mav)
+        if self.signing is not None:
+            frame = self.signing.sign_frame(frame, msg.crc_extra)
         self._sent(len(frame))
         return frame
 
@@ -200,12 +243,15 @@ class MavlinkCodec:
         while plen > 1 and payload[plen - 1] == 0:
             plen -= 1
         mav = self.mav
-        hdr = struct.pack("<BBBBBBBHB", STX_V2, plen, 0, 0, mav.seq, mav.srcSystem,
-                          mav.srcComponent, msg_id & 0xFFFF, msg_id >> 16)
+        sg = self.signing
+        hdr = struct.pack("<BBBBBBBHB", STX_V2, plen, _IFLAG_SIGNED if sg is not None else 0, 0,
+                          mav.seq, mav.srcSystem, mav.srcComponent, msg_id & 0xFFFF, msg_id >> 16)
         body = hdr + bytes(payload[:plen])
         crc = self._x25crc(body[1:])
         crc.accumulate(bytes((cls.crc_extra,)))
         frame = body + struct.pack("<H", crc.crc)
+        if sg is not None:
+            frame = sg.append_signature(frame)
         self._sent(len(frame))
         return frame
 

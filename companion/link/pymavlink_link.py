@@ -117,18 +117,22 @@ class PymavlinkLink:
         How long a command may stay IN_PROGRESS after its last progress ACK.
     heartbeat_timeout_s : float
         ``connected`` turns False this long after the last autopilot HEARTBEAT.
+    signing : SigningState, optional
+        MAVLink 2 signing (:mod:`companion.link.signing`): sign every frame we send; with
+        ``signing.require`` drop unsigned, wrongly signed and replayed input before it is decoded
+        into samples, statuses or ACKs.
     """
 
     def __init__(self, url_or_transport: str | Transport, sysid: int = 1, compid: int = 191, *,
                  clock: Clock | None = None, stream_rates: Mapping[int, float] | None = None,
                  heartbeat_period_s: float = 1.0, autopilot_compid: int = 1,
                  in_progress_timeout_s: float = 10.0, heartbeat_timeout_s: float = 3.0,
-                 dialect: ModuleType = mavlink) -> None:
+                 dialect: ModuleType = mavlink, signing: Any = None) -> None:
         if isinstance(url_or_transport, Transport):
             self.transport = url_or_transport
         else:
             self.transport = make_transport(url_or_transport)
-        self.codec = MavlinkCodec(sysid, compid, dialect=dialect)
+        self.codec = MavlinkCodec(sysid, compid, dialect=dialect, signing=signing)
         self.clock: Clock = clock if clock is not None else MonotonicClock()
         self.stream_rates = dict(DEFAULT_STREAM_RATES if stream_rates is None else stream_rates)
         self.heartbeat_period_s = heartbeat_period_s
@@ -195,8 +199,14 @@ class PymavlinkLink:
             await self.transport.open()
             self._spawn(self._heartbeat_loop(), "heartbeat")
             if not await self._wait(self._discovered, self._deadline(timeout_s)):
+                hint = ""
+                if self.codec.stats.rejected_signature:
+                    sg = self.codec.signing
+                    why = sg.last_reject[0].value if sg is not None and sg.last_reject else "?"
+                    hint = (f"; {self.codec.stats.rejected_signature} frames dropped by MAVLink signing "
+                            f"(last: {why}): does the autopilot use the same key and sign its output?")
                 raise LinkTimeout(f"no autopilot HEARTBEAT on {self.transport.endpoint.url} within "
-                                  f"{timeout_s} s (frames received: {self.counters.rx_frames})")
+                                  f"{timeout_s} s (frames received: {self.counters.rx_frames}{hint})")
             self._discovered.result()
             log.info("autopilot %d/%d found (autopilot type %s, vehicle type %s)", self.target_system,
                      self.target_component, self.autopilot_type, self.vehicle_type)
@@ -222,11 +232,24 @@ class PymavlinkLink:
             for w in ws:
                 if not w.fut.done():
                     w.fut.set_exception(err)
+                    w.fut.exception()      # retrieved: no "never retrieved" log if nobody waits
         self._waiters.clear()
         if self._discovered is not None and not self._discovered.done():
             self._discovered.set_exception(err)
+            self._discovered.exception()
         self.transport.set_receiver(None)
         await self.transport.close()
+
+    def enable_signing(self, signing: Any) -> None:
+        """Switch MAVLink 2 signing on (a :class:`~companion.link.signing.SigningState`) before
+        :meth:`start`; see the class docstring."""
+        if self._started:
+            raise LinkError("enable_signing() must be called before start()")
+        self.codec.signing = signing
+
+    @property
+    def signing(self) -> Any:
+        return self.codec.signing
 
     def _spawn(self, coro: Any, name: str) -> asyncio.Task:
         task = asyncio.get_running_loop().create_task(coro, name=f"{type(self).__name__}.{name}")
@@ -267,7 +290,10 @@ class PymavlinkLink:
                 "own_echo_frames": c.own_echo_frames, "commands_sent": c.commands_sent,
                 "command_retries": c.command_retries, "command_timeouts": c.command_timeouts,
                 "command_rejections": c.command_rejections, "param_retries": c.param_retries,
-                "setpoints_sent": c.setpoints_sent, "listener_errors": c.listener_errors}
+                "setpoints_sent": c.setpoints_sent, "listener_errors": c.listener_errors,
+                "rejected_signature": k.rejected_signature,
+                **({f"signing_{n}": v for n, v in self.codec.signing.stats.as_dict().items()}
+                   if self.codec.signing is not None else {})}
 
     # ------------------------------------------------------------------ sending
     def send_message(self, msg: Any) -> None:
