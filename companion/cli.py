@@ -196,7 +196,8 @@ def _open_recorder(path: str | None, cfg, *, lockstep: bool = False,
                        run_metadata={k: str(v) for k, v in (metadata or {}).items()})
     for f in params_files or []:
         try:
-            data = open(f, "rb").read()
+            with open(f, "rb") as fh:
+                data = fh.read()
         except OSError:
             continue
         rec.attach(os.path.basename(f), "text/plain", data)

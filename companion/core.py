@@ -141,7 +141,8 @@ class FlightCore:
             self.phase = Phase.ABORTED
             return TickResult(None, self.phase, est, None, self.fault)
         self.last_setpoint = sp
-        if self.phase == Phase.LANDING:
+        if self.phase in (Phase.HOLD, Phase.LANDING):
+            # also while hovering before t0: a hover that is already diving must not start a landing
             err = self._tracking_fault(est, diag.y_ref)
             if err is not None:
                 self.fault = err

@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import enum
 import logging
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -28,17 +29,17 @@ class LoopStats:
     ticks: int = 0
     missed: int = 0
     late_start_max_ns: int = 0
-    lateness_ns: list[int] = field(default_factory=list)   # start - deadline, bounded
-    duration_ns: list[int] = field(default_factory=list)   # end - start, bounded
-    keep: int = 200_000
+    # the newest ticks' timing (a ring: memory stays flat however long the flight)
+    lateness_ns: deque = field(default_factory=lambda: deque(maxlen=60_000))  # start - deadline
+    duration_ns: deque = field(default_factory=lambda: deque(maxlen=60_000))  # end - start
 
     def add(self, deadline: int, start: int, end: int) -> None:
         self.ticks += 1
         late = start - deadline
-        self.late_start_max_ns = max(self.late_start_max_ns, late)
-        if len(self.lateness_ns) < self.keep:
-            self.lateness_ns.append(late)
-            self.duration_ns.append(end - start)
+        if late > self.late_start_max_ns:
+            self.late_start_max_ns = late
+        self.lateness_ns.append(late)
+        self.duration_ns.append(end - start)
 
 
 TickFn = Callable[[int], bool]

@@ -38,7 +38,7 @@ async def param_preflight(mission: "Mission") -> None:
     """Refuse to fly when PX4 parameters the controller relies on have unsafe values."""
     from companion.params_tool import expected_for_preflight, preflight_param_check
     expected = expected_for_preflight(mission.cfg.controller.vehicle.hover_thrust_norm)
-    problems = await preflight_param_check(mission.link, expected)
+    problems = await preflight_param_check(mission.link, expected, retries=3)
     if problems:
         raise FailsafeError("unsafe PX4 parameters: " + "; ".join(problems))
 
@@ -342,21 +342,38 @@ class Mission:
         await self._wait_for(lambda: self.core.estimator.ready(), 5.0, "an estimate above the slope")
 
     async def _hand_over(self, reason: str) -> None:
-        """Give the vehicle to PX4 if it is in the air and we were flying it."""
+        """Give the vehicle to PX4 (Hold, or Land) if it is in the air and we are flying it.
+
+        Never overrides somebody else: if the HEARTBEAT shows a mode other than OFFBOARD (PX4's own
+        failsafe, or a pilot), or the vehicle is on the ground, nothing is sent. The mode request
+        is re-sent at most 3 times, each after re-reading the HEARTBEAT.
+        """
         self._command("abort", reason=reason)
         await self._stop_loop()
-        st = self.link.status
-        if st is None or not st.armed:
-            return
-        if self.core.phase is Phase.ABORTED and self.state in ("touchdown", "disarmed"):
+        if self.state in ("touchdown", "disarmed"):
             return
         sub = PX4_AUTO_LAND if self.cfg.failsafe.abort_action == "land" else PX4_AUTO_LOITER
-        try:
-            await self.link.set_px4_mode(PX4_MAIN_AUTO, sub)
-            self._set_state("handed_to_px4", mode="land" if sub == PX4_AUTO_LAND else "hold")
-        except (LinkError, CommandRejected) as exc:
-            log.error("could not hand over to PX4 (%s); PX4's offboard-loss failsafe will act", exc)
-            self._set_state("handover_failed", error=str(exc))
+        for attempt in range(3):
+            st = self.link.status
+            if st is None or not st.armed:
+                return
+            if st.main_mode != PX4_MAIN_OFFBOARD:
+                self._set_state("px4_in_control", custom_mode=st.custom_mode)
+                return
+            if st.landed_state == MAV_LANDED_STATE_ON_GROUND:
+                self._set_state("on_ground_armed", note="left to PX4's land detector")
+                return
+            try:
+                await self.link.command_long(176, 1.0, float(PX4_MAIN_AUTO), float(sub),
+                                             timeout_s=1.0, retries=0)
+                self._set_state("handed_to_px4", mode="land" if sub == PX4_AUTO_LAND else "hold")
+                return
+            except CommandRejected as exc:
+                log.error("PX4 refused the hand-over (MAV_RESULT %s)", exc.result)
+            except LinkError as exc:
+                log.error("hand-over attempt %d: %s", attempt + 1, exc)
+        log.error("could not hand over to PX4; PX4's offboard-loss failsafe acts (COM_OF_LOSS_T)")
+        self._set_state("handover_failed")
 
     async def _stop_loop(self) -> None:
         t = self._loop_task
