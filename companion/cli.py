@@ -45,6 +45,8 @@ def _load_cfg(args: argparse.Namespace, extra: dict[str, Any] | None = None):
         overrides["slope.roll_deg"] = args.slope_roll_deg
     if args.slope_pitch_deg is not None:
         overrides["slope.pitch_deg"] = args.slope_pitch_deg
+    if getattr(args, "no_lateral", False):
+        overrides["controller.lateral_enabled"] = False
     overrides.update(extra or {})
     return load_config(args.config, overrides)
 
@@ -64,6 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--takeover", action="store_true",
                      help="the vehicle is already hovering above the slope: take over from there")
     fly.add_argument("--no-rc", action="store_true", help="disable the robust compensator (paper comparison)")
+    fly.add_argument("--no-lateral", action="store_true",
+                     help="the paper's height+attitude-only controller (no horizontal position channels)")
     fly.add_argument("--skip-param-check", action="store_true",
                      help="do not check the PX4 parameters the controller relies on (not for real flights)")
     fly.add_argument("--signing-key", metavar="FILE",
@@ -78,6 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="hover: take over above the slope (the paper's t0); ground: arm, take off "
                            "and reposition above the landing point with PX4's modes first")
     demo.add_argument("--no-rc", action="store_true", help="disable the robust compensator")
+    demo.add_argument("--no-lateral", action="store_true",
+                      help="the paper's height+attitude-only controller (no horizontal position channels)")
     demo.add_argument("--compare", action="store_true", help="run with and without RC and compare")
     demo.add_argument("--mismatch", choices=["none", "paper"], default="none",
                       help="paper: true mass +20%%, inertia -15%%, thrust coefficient -10%%, 5 mm CoM offset")
@@ -393,6 +399,8 @@ async def _params(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    # the LQT plan's small matrix work is slower with a BLAS thread pool on a 2-4 core companion
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     if argv[:1] == ["campaign"]:
         # the campaign has its own parser (argparse's REMAINDER would not take leading options)
         from companion.campaign import main_campaign

@@ -76,7 +76,8 @@ class FlightCore:
             self.last_att_rx_ns = t_ns
 
     def command(self, name: str, t_ns: int, **args: Any) -> None:
-        """Mission commands: ``hold`` (start holding here), ``land`` (plan t0 = now), ``abort``."""
+        """Mission commands: ``hold`` (start holding here), ``rewarm`` (OFFBOARD engaged: restart
+        the filters from the current estimate), ``land`` (plan t0 = now), ``abort``."""
         t_s = t_ns * 1e-9
         if name == "hold":
             est = self.estimator.estimate()
@@ -100,6 +101,12 @@ class FlightCore:
             self.t0_s = t_s
             self.tf_s = float(getattr(plan, "tf_s", t_s + self.cfg.mission.landing_duration_s))
             self.phase = Phase.LANDING
+        elif name == "rewarm":
+            # once PX4 is in OFFBOARD our setpoints drive the vehicle: restart the observer and
+            # RC from the current estimate (before, they compared the plant with ignored inputs)
+            est = self.estimator.estimate()
+            if est is not None and est.valid and est.is_finite() and hasattr(self.controller, "rewarm"):
+                self.controller.rewarm(est)
         elif name == "abort":
             self.fault = self.fault or str(args.get("reason", "abort"))
             self.phase = Phase.ABORTED

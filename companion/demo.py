@@ -122,8 +122,9 @@ class LockstepRun:
         from companion.link.pymavlink_link import PymavlinkLink
         from companion.link.transport import MemoryTransport
 
-        if opts.start == "ground" and cfg.mission.landing_point_ne_m is None:
-            # the SITL's landing patch is centred on the local origin
+        if cfg.mission.landing_point_ne_m is None:
+            # the SITL's landing patch is centred on the local origin: the user knows where the
+            # landing point is (otherwise it is the position sampled at takeover)
             cfg = dataclasses.replace(cfg, mission=dataclasses.replace(cfg.mission, landing_point_ne_m=(0.0, 0.0)))
         self.cfg, self.opts = cfg, opts
         self.sim = sim if sim is not None else build_sim(opts, param_overrides)

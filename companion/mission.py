@@ -248,6 +248,7 @@ class Mission:
         except LinkTimeout as exc:
             raise FailsafeError(f"offboard rejected: no COMMAND_ACK ({exc})") from exc
         await self._wait_for(self._in_offboard, cfg.mission.offboard_ack_timeout_s, "OFFBOARD in HEARTBEAT")
+        self._command("rewarm")
         self._set_state("settle", seconds=cfg.mission.settle_s)
         await self._watch(cfg.mission.settle_s)
         self._command("land")

@@ -18,13 +18,15 @@ from companion.config import load_config
 from companion.controller.models import discretize_zoh
 from companion.demo import DemoOptions, LockstepRun, run_seeds, summarize
 
-RELAXED = {"failsafe.max_height_error_m": 5.0, "failsafe.max_attitude_error_deg": 90.0}
+# the paper's method: height and attitude only (no lateral channels)
+PAPER = {"controller.lateral_enabled": False}
+RELAXED = {**PAPER, "failsafe.max_height_error_m": 5.0, "failsafe.max_attitude_error_deg": 90.0}
 
 
 @pytest.mark.slow
 def test_rc_table_ten_seeds_touchdown_errors_and_ratio_without_rc():
     opts = DemoOptions(mismatch="paper", latency_ms=10.0, max_sim_s=30.0)
-    on = summarize(run_seeds(load_config(None, {}), opts, range(10)))
+    on = summarize(run_seeds(load_config(None, PAPER), opts, range(10)))
     off = summarize(run_seeds(load_config(None, RELAXED), dataclasses.replace(opts, rc=False), range(10)))
     # with RC: the paper's experiment reached 2.6 mrad at touchdown; the issue asks <= 3 mrad, <= 3 mm
     assert on["touchdown_roll_error_rad_mean_abs"] <= 3e-3

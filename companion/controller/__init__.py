@@ -3,13 +3,15 @@ compensator and actuation for PX4's body-rate interface. Pure code: no I/O, no c
 
 Modules: :mod:`.config` (frozen, validated configuration), :mod:`.models` (channel models),
 :mod:`.reference` (sigmoid + leg-clearance plan), :mod:`.lqt`, :mod:`.observer`, :mod:`.robust`,
-:mod:`.actuation`, :mod:`.pipeline` (:class:`Controller`).
+:mod:`.actuation`, :mod:`.lateral` (horizontal position/velocity coupled to roll and pitch: planner and
+coupled LQT models, issue 7), :mod:`.pipeline` (:class:`Controller`).
 """
 
 from companion.controller.config import (
     ActuationLimits,
     ChannelConfig,
     ControllerConfig,
+    LateralConfig,
     PlanError,
     VehicleParams,
     default_config,
@@ -25,6 +27,7 @@ __all__ = [
     "ControllerConfig",
     "Diagnostics",
     "GearGeometry",
+    "LateralConfig",
     "LandingPlan",
     "PlanError",
     "Slope",

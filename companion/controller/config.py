@@ -32,6 +32,7 @@ __all__ = [
     "VehicleParams",
     "ChannelConfig",
     "ActuationLimits",
+    "LateralConfig",
     "ControllerConfig",
     "as_matrix",
     "paper_vehicle",
@@ -330,6 +331,169 @@ class ActuationLimits:
 
 
 @dataclass(frozen=True, slots=True)
+class LateralConfig:
+    """Horizontal position/velocity control coupled to roll and pitch (issue 7, :mod:`.lateral`).
+
+    Weights are cost densities per second (like :class:`ChannelConfig`), terminal weights plain.
+    Deviations are from the planned trajectory; one set for both horizontal axes.
+
+    Attributes
+    ----------
+    q_pos_1_m2_s, q_vel_1_m2_s3 : float
+        Running weights on position (1/m^2/s) and velocity (s/m^2) deviation.
+    q_att_1_rad2_s : float
+        Running weight on the attitude deviation before the attitude matches the slope, 1/rad^2/s.
+    q_att_matched_1_rad2_s : float
+        The same over the matched window (keeps the gear parallel; the plan has done the work).
+    q_rate_s_rad2 : float
+        Running weight on the attitude-rate deviation, s/rad^2.
+    r_s_rad2 : float
+        Weight on the rate-command deviation, s/rad^2.
+    s_pos_1_m2, s_vel_s2_m2, s_att_1_rad2, s_rate_s2_rad2 : float
+        Terminal weights at ``tf``: landing-point error, velocity (along-slope speed), attitude,
+        attitude rate.
+    correction_deadline_s : float
+        The landing-point and velocity weights act on the state this long before the attitude
+        match; from then on the attitude has ``q_att_matched`` (>= 0, s).
+    hold_q_pos_1_m2_s, hold_q_vel_1_m2_s3, hold_q_att_1_rad2_s, hold_q_rate_s_rad2, hold_r_s_rad2 : float
+        Stationary position hold before ``t0`` (and without a plan).
+    match_window_s : float
+        The attitude equals the slope attitude (rate command 0) over ``[tf - match_window, tf]``, s
+        (> 0): the legs stay clear until then (pitfall 12); the approach arrives moving uphill at
+        about ``g sin(slope) match_window`` (pitfall 13).
+    maneuver_s : float
+        Shortest counter-roll manoeuvre before the match, s; lengthened (up to the whole horizon)
+        until the rotor limits below hold.
+    min_touchdown_sink_m_s : float
+        The altitude sigmoid is delayed (its ``beta`` raised) until it descends at least this fast at
+        ``tf``, m/s: touchdown timing errors are height errors divided by the sink rate, and the
+        along-slope speed grows by ``g sin(slope)`` per second of timing error (pitfall 13).
+    excursion_weight : float
+        Planner cost of the sideways swoop, ``int (p - p*)^2 dt`` against ``int u'^2 dt``,
+        (rad/s^2)^2/m^2 (0: the smoothest manoeuvre, which swoops far).
+    max_excursion_m : float
+        Largest planned distance from the touchdown point per axis, m: keeps the swoop over the
+        slope (a 20 deg patch raised 0.5 m meets the ground 1.37 m downhill) and the rangefinder on
+        it. The weight is raised (x4, x16) until the plan fits.
+    jerk_weight_s2 : float
+        Planner cost of changes of the angular acceleration, ``int u''^2 dt`` against ``int u'^2 dt``,
+        s^2 (>= 0): PX4's rate loop (tens of ms of lag) then follows the swing's end with less
+        torque.
+    max_att_accel_rad_s2 : float
+        Largest planned angular acceleration (roll/pitch), rad/s^2: the rotor-torque budget of the
+        plan, the rest is left to the feedback and the RC.
+    thrust_reserve_norm : float
+        Collective thrust the plan leaves below ``limits.thrust_max_norm`` (at the hover thrust the
+        height RC measured), normalised.
+    thrust_gain_from_hover : bool
+        At ``t0`` take the hover thrust the height RC has found (nominal + its correction) as a
+        *gain* error of the thrust (mass, rotor coefficient) and scale the height LQT's input by
+        ``hover_measured / hover`` (the RC and the observer see the unscaled input). Keeps the
+        vertical accelerations of the flare right under a 20-30 % gain error, which the RC would
+        otherwise chase with its filter lag.
+    drag_1_s : float
+        Linear horizontal drag per unit mass, 1/s; default: the paper airframe as the SITL models it
+        (0.3 N s/m over 1.6 kg). 0 if unknown: the RC then sees it as a (lagging) disturbance, which
+        costs centimetres at the speeds of a 20 deg approach.
+    rate_tau_s : (2,) tuple of float or None
+        PX4 rate loop (pitch, roll) as the coupled LQT models it: first-order lag after
+        ``rate_delay_s`` of dead time, s. None: ``vehicle.rate_tau_s`` and no dead time. Default: the
+        first-order + dead-time fit of the SITL's rate loop (``sitl/rate_control.py``: 0.043 s after
+        0.022 s); the paper mode keeps ``vehicle.rate_tau_s``.
+    rate_delay_s : float
+        That dead time, s (>= 0): the planned rate command is sent ``latency_s + rate_delay_s``
+        early.
+    height_q1 : float
+        Height tracking weight of the landing plan in the lateral mode, 1/m^2/s (the paper mode keeps
+        ``height.q1``): the swoop's vertical drag and the ground effect are disturbances the soft
+        paper-mode loop follows too slowly for the touchdown timing (pitfall 13).
+    rc_f_rad_s : float
+        Bandwidth of the lateral RC (equivalent disturbance acceleration from the measured velocity
+        and the thrust direction), rad/s.
+    rc_order : int
+        Order of its filter ``(f/(s+f))^order``: 1 or 2 (2 keeps velocity noise out).
+    obs_pos_std_m, obs_vel_std_m_s : float
+        White noise of the position and velocity measurements (PX4's LOCAL_POSITION_NED), m, m/s.
+    obs_sample_s : float
+        Their sample period, s (100 Hz stream: 0.01).
+    obs_accel_std_m_s2_rt_hz : float
+        Unknown horizontal acceleration (beyond the thrust direction and the RC's estimate) as white
+        noise, m/s^2/sqrt(Hz): the (position, velocity) observer is the steady Kalman filter of these
+        noise levels (:func:`~.observer.lqe_gain`).
+    s_tf_fraction : float
+        The landing-point and velocity weights are applied to the state at the attitude match
+        ``tm`` (from there the attitude is held and only the along-slope acceleration acts, so the
+        state at ``tf`` follows); this fraction of them also weighs the state at ``tf`` (>= 0).
+    plan_iterations : int
+        Gauss-Newton iterations of the planner (re-linearisations of the thrust direction).
+    """
+
+    q_pos_1_m2_s: float = 4.0
+    q_vel_1_m2_s3: float = 1.0
+    q_att_1_rad2_s: float = 128.0
+    q_att_matched_1_rad2_s: float = 128.0
+    q_rate_s_rad2: float = 5.0
+    r_s_rad2: float = 1.0
+    s_pos_1_m2: float = 2000.0
+    s_vel_s2_m2: float = 200.0
+    s_att_1_rad2: float = 100.0
+    s_rate_s2_rad2: float = 1.0
+    correction_deadline_s: float = 0.2
+    hold_q_pos_1_m2_s: float = 4.0
+    hold_q_vel_1_m2_s3: float = 2.0
+    hold_q_att_1_rad2_s: float = 10.0
+    hold_q_rate_s_rad2: float = 0.1
+    hold_r_s_rad2: float = 1.0
+    match_window_s: float = 0.15
+    maneuver_s: float = 2.5
+    min_touchdown_sink_m_s: float = 0.12
+    excursion_weight: float = 30.0
+    max_excursion_m: float = 1.0
+    jerk_weight_s2: float = 0.0
+    max_att_accel_rad_s2: float = 8.0
+    thrust_reserve_norm: float = 0.08
+    thrust_gain_from_hover: bool = True
+    drag_1_s: float = 0.19
+    rate_tau_s: tuple[float, float] | None = (0.043, 0.043)
+    rate_delay_s: float = 0.022
+    height_q1: float = 400.0
+    rc_f_rad_s: float = 3.0
+    rc_order: int = 2
+    obs_pos_std_m: float = 0.01
+    obs_vel_std_m_s: float = 0.02
+    obs_sample_s: float = 0.01
+    obs_accel_std_m_s2_rt_hz: float = 0.01
+    s_tf_fraction: float = 0.0
+    plan_iterations: int = 6
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        for nm in ("q_pos_1_m2_s", "q_vel_1_m2_s3", "q_att_1_rad2_s", "q_att_matched_1_rad2_s", "r_s_rad2",
+                   "hold_q_pos_1_m2_s", "hold_q_vel_1_m2_s3", "hold_q_att_1_rad2_s", "hold_r_s_rad2",
+                   "match_window_s", "maneuver_s", "max_att_accel_rad_s2", "rc_f_rad_s", "obs_pos_std_m",
+                   "max_excursion_m", "height_q1",
+                   "obs_vel_std_m_s", "obs_sample_s", "obs_accel_std_m_s2_rt_hz"):
+            set_(self, nm, _positive(f"lateral.{nm}", getattr(self, nm)))
+        for nm in ("q_rate_s_rad2", "s_pos_1_m2", "s_vel_s2_m2", "s_att_1_rad2", "s_rate_s2_rad2",
+                   "hold_q_rate_s_rad2", "thrust_reserve_norm", "drag_1_s", "s_tf_fraction",
+                   "min_touchdown_sink_m_s", "correction_deadline_s", "excursion_weight", "rate_delay_s",
+                   "jerk_weight_s2"):
+            set_(self, nm, _nonneg(f"lateral.{nm}", getattr(self, nm)))
+        if not isinstance(self.thrust_gain_from_hover, (bool, np.bool_)):
+            raise ConfigError(f"lateral.thrust_gain_from_hover: expected bool, got {self.thrust_gain_from_hover!r}")
+        set_(self, "thrust_gain_from_hover", bool(self.thrust_gain_from_hover))
+        for nm in ("rc_order", "plan_iterations"):
+            v = getattr(self, nm)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ConfigError(f"lateral.{nm}: expected an integer >= 1, got {v!r}")
+            set_(self, nm, int(v))
+        if self.rate_tau_s is not None:
+            set_(self, "rate_tau_s", _tuple_of("lateral.rate_tau_s", self.rate_tau_s, 2, _positive))
+        if self.rc_order > 2:
+            raise ConfigError(f"lateral.rc_order: expected 1 or 2, got {self.rc_order!r}")
+
+
+@dataclass(frozen=True, slots=True)
 class ControllerConfig:
     """Everything the :class:`~.pipeline.Controller` needs besides the slope and the gear.
 
@@ -354,6 +518,15 @@ class ControllerConfig:
         not yet matched, m (>= 0).
     max_slope_rad : float
         Largest accepted slope roll/pitch magnitude, rad, in (0, pi/2).
+    lateral_enabled : bool
+        Control the horizontal position and velocity too (issue 7, :mod:`.lateral`): roll and pitch
+        become coupled (position, velocity, angle, rate) channels with the landing point and the
+        along-slope speed in the terminal cost, following a planned counter-roll approach; the
+        height channel gets the slope rise under the moving vehicle as a known input. False: the
+        paper's height + attitude mode, bit-identical to the controller without this option
+        (``pos_ned_m`` / ``vel_ned_m_s`` are then ignored).
+    lateral : LateralConfig
+        Design of the lateral mode.
     """
 
     vehicle: VehicleParams
@@ -368,9 +541,16 @@ class ControllerConfig:
     rc_enabled: bool = True
     clearance_margin_m: float = 0.01
     max_slope_rad: float = math.radians(35.0)
+    lateral_enabled: bool = True
+    lateral: LateralConfig = LateralConfig()
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
+        if not isinstance(self.lateral_enabled, (bool, np.bool_)):
+            raise ConfigError(f"lateral_enabled: expected bool, got {self.lateral_enabled!r}")
+        set_(self, "lateral_enabled", bool(self.lateral_enabled))
+        if not isinstance(self.lateral, LateralConfig):
+            raise ConfigError(f"lateral: expected LateralConfig, got {type(self.lateral).__name__}")
         if not isinstance(self.vehicle, VehicleParams):
             raise ConfigError(f"vehicle: expected VehicleParams, got {type(self.vehicle).__name__}")
         for ch in CHANNELS:

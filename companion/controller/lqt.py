@@ -54,7 +54,8 @@ import scipy.linalg
 from companion.controller.models import DiscreteModel, uncontrollable_modes, unobservable_modes
 from companion.errors import ConfigError, DimensionError
 
-__all__ = ["LqtPlan", "StationaryLaw", "stationary_law", "sweep", "hold_plan", "predict_outputs"]
+__all__ = ["LqtPlan", "StationaryLaw", "stationary_law", "sweep", "hold_plan", "predict_outputs", "sweep_ltv",
+           "sweep_ltv_batch", "stationary_disturbance_law"]
 
 
 def _ro(a: np.ndarray) -> np.ndarray:
@@ -355,3 +356,193 @@ def predict_outputs(plan: LqtPlan, dm: DiscreteModel, x0: np.ndarray, t_s: float
         x = dm.ad @ x + dm.bd @ (-plan.gains[i] @ x + plan.ff[i])
         i += 1
     return dm.c @ x
+
+
+# --------------------------------------------------------------------------- time-varying models
+def sweep_ltv(ad_seq: np.ndarray, bd_seq: np.ndarray, q_seq: np.ndarray, r: np.ndarray, s: np.ndarray,
+              x_ref: np.ndarray, u_ref: np.ndarray, c_seq: np.ndarray | None = None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Finite-horizon LQ tracking for a time-varying affine model with a state *and* input reference.
+
+    Minimises ``1/2 (x_N - xr_N)' S (x_N - xr_N) + 1/2 sum_k [(x_k - xr_k)' Q_k (x_k - xr_k)
+    + (u_k - ur_k)' R (u_k - ur_k)]`` for ``x_{k+1} = A_k x_k + B_k u_k + c_k``. With
+    ``V_{k+1}(x) = 1/2 x' P x - beta' x``::
+
+        M = R + B' P B,   K = M^{-1} B' P A,   u_k = -K x + M^{-1} (R ur_k + B' (beta - P c_k))
+        P_k = Q_k + A' P (A - B K),   beta_k = Q_k xr_k + A' (beta - P (B f_k + c_k)),   f_k = u_k + K x
+        P_N = S,  beta_N = S xr_N
+
+    (the same algebra as :func:`sweep` with ``ur = 0``, ``c = 0``; for a reference that satisfies the
+    model, ``u_k = ur_k - K_k (x_k - xr_k)`` exactly). The weights here are *discrete* (already
+    multiplied by the period where they are densities).
+
+    Parameters
+    ----------
+    ad_seq : (N, n, n) ndarray
+    bd_seq : (N, n, p) ndarray
+    q_seq : (N, n, n) ndarray
+    r : (p, p) ndarray
+    s : (n, n) ndarray
+    x_ref : (N + 1, n) ndarray
+    u_ref : (N, p) ndarray
+    c_seq : (N, n) ndarray, optional
+        Affine term (zeros if None).
+
+    Returns
+    -------
+    gains : (N, p, n) ndarray
+    ff : (N, p) ndarray
+        ``u_k = ff_k - gains_k @ x_k``.
+    p0 : (n, n) ndarray
+        ``P_0``.
+
+    Raises
+    ------
+    DimensionError
+        Inconsistent shapes.
+    """
+    ad_seq = np.asarray(ad_seq, dtype=float)
+    bd_seq = np.asarray(bd_seq, dtype=float)
+    n_steps, n, _ = ad_seq.shape
+    p_in = bd_seq.shape[2]
+    q_seq = np.asarray(q_seq, dtype=float)
+    r = np.atleast_2d(np.asarray(r, dtype=float))
+    s = np.asarray(s, dtype=float)
+    x_ref = np.asarray(x_ref, dtype=float)
+    u_ref = np.asarray(u_ref, dtype=float).reshape(n_steps, p_in)
+    c_seq = np.zeros((n_steps, n)) if c_seq is None else np.asarray(c_seq, dtype=float)
+    for nm, arr, shp in (("bd_seq", bd_seq, (n_steps, n, p_in)), ("q_seq", q_seq, (n_steps, n, n)),
+                         ("r", r, (p_in, p_in)), ("s", s, (n, n)), ("x_ref", x_ref, (n_steps + 1, n)),
+                         ("c_seq", c_seq, (n_steps, n))):
+        if arr.shape != shp:
+            raise DimensionError(f"lqt.{nm}: expected shape {shp} instead of {arr.shape}")
+    gains = np.empty((n_steps, p_in, n))
+    ff = np.empty((n_steps, p_in))
+    pm = s.copy()
+    beta = s @ x_ref[-1]
+    if p_in == 1:   # scalar M: no solves (same algebra)
+        r0 = float(r[0, 0])
+        bv = bd_seq[:, :, 0]
+        ur = u_ref[:, 0]
+        qx = np.einsum("kij,kj->ki", q_seq, x_ref[:-1])
+        for k in range(n_steps - 1, -1, -1):
+            a = ad_seq[k]
+            b = bv[k]
+            c = c_seq[k]
+            pb = pm @ b
+            inv_m = 1.0 / (r0 + b @ pb)
+            kk = (pb @ a) * inv_m
+            fk = (r0 * ur[k] + b @ (beta - pm @ c)) * inv_m
+            gains[k, 0] = kk
+            ff[k, 0] = fk
+            beta = qx[k] + (beta - pm @ (b * fk + c)) @ a
+            pm = q_seq[k] + a.T @ (pm @ a - np.outer(pb, kk))
+            pm = 0.5 * (pm + pm.T)
+        return gains, ff, pm
+    for k in range(n_steps - 1, -1, -1):
+        a = ad_seq[k]
+        b = bd_seq[k]
+        pb = pm @ b
+        mm = r + b.T @ pb
+        kk = np.linalg.solve(mm, pb.T @ a)
+        fk = np.linalg.solve(mm, r @ u_ref[k] + b.T @ (beta - pm @ c_seq[k]))
+        gains[k] = kk
+        ff[k] = fk
+        beta = q_seq[k] @ x_ref[k] + a.T @ (beta - pm @ (b @ fk + c_seq[k]))
+        pm = q_seq[k] + a.T @ (pm @ a - pb @ kk)
+        pm = 0.5 * (pm + pm.T)
+    return gains, ff, pm
+
+
+def sweep_ltv_batch(ad_seq: np.ndarray, bd_seq: np.ndarray, q_seq: np.ndarray, r: np.ndarray, s: np.ndarray,
+                    x_ref: np.ndarray, u_ref: np.ndarray, c_seq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`sweep_ltv` for ``B`` independent single-input problems at once (same algebra, batched).
+
+    Shapes: ``ad_seq (B, N, n, n)``, ``bd_seq (B, N, n)``, ``q_seq (B, N, n, n)``, ``r (B,)``,
+    ``s (B, n, n)``, ``x_ref (B, N + 1, n)``, ``u_ref (B, N)``, ``c_seq (B, N, n)``.
+
+    Returns
+    -------
+    gains : (B, N, n) ndarray
+    ff : (B, N) ndarray
+        ``u_k = ff_k - gains_k @ x_k`` per problem.
+    """
+    ad_seq = np.asarray(ad_seq, dtype=float)
+    nb, n_steps, n, _ = ad_seq.shape
+    bd_seq = np.asarray(bd_seq, dtype=float)
+    r = np.asarray(r, dtype=float).reshape(nb)
+    for nm, arr, shp in (("bd_seq", bd_seq, (nb, n_steps, n)), ("q_seq", q_seq, (nb, n_steps, n, n)),
+                         ("s", s, (nb, n, n)), ("x_ref", x_ref, (nb, n_steps + 1, n)), ("u_ref", u_ref, (nb, n_steps)),
+                         ("c_seq", c_seq, (nb, n_steps, n))):
+        if np.shape(arr) != shp:
+            raise DimensionError(f"lqt.{nm}: expected shape {shp} instead of {np.shape(arr)}")
+    gains = np.empty((nb, n_steps, n))
+    ff = np.empty((nb, n_steps))
+    pm = np.array(s, dtype=float)
+    xr = np.asarray(x_ref, dtype=float)[:, :, :, None]                 # (B, N+1, n, 1)
+    beta = pm @ xr[:, -1]                                              # (B, n, 1)
+    qx = np.asarray(q_seq, dtype=float) @ xr[:, :-1]                   # (B, N, n, 1)
+    bcol = bd_seq[:, :, :, None]                                       # (B, N, n, 1)
+    brow = bd_seq[:, :, None, :]                                       # (B, N, 1, n)
+    ccol = np.asarray(c_seq, dtype=float)[:, :, :, None]
+    ad_t = np.swapaxes(ad_seq, 2, 3)
+    rr = r[:, None, None]
+    ur = np.asarray(u_ref, dtype=float)[:, :, None, None]
+    for k in range(n_steps - 1, -1, -1):
+        a = ad_seq[:, k]
+        at = ad_t[:, k]
+        bc = bcol[:, k]
+        br = brow[:, k]
+        pb = pm @ bc                                                   # (B, n, 1)
+        inv_m = 1.0 / (rr + br @ pb)                                   # (B, 1, 1)
+        kk = (np.swapaxes(pb, 1, 2) @ a) * inv_m                       # (B, 1, n)
+        fk = (rr * ur[:, k] + br @ (beta - pm @ ccol[:, k])) * inv_m  # (B, 1, 1)
+        gains[:, k] = kk[:, 0]
+        ff[:, k] = fk[:, 0, 0]
+        beta = qx[:, k] + at @ (beta - pm @ (bc * fk + ccol[:, k]))
+        pm = q_seq[:, k] + at @ (pm @ a - pb @ kk)
+        pm = 0.5 * (pm + np.swapaxes(pm, 1, 2))
+    return gains, ff
+
+
+def stationary_disturbance_law(ad: np.ndarray, bd: np.ndarray, e: np.ndarray, qd: np.ndarray, rd: np.ndarray
+                               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Infinite-horizon LQR ``u = -K x - K_d d`` for ``x+ = A x + B u + E d`` with a constant known ``d``.
+
+    ``K`` from the DARE of ``(A, B, Qd, Rd)``; the disturbance feed-forward is the stationary limit
+    of the augmented sweep (``d`` an uncontrollable constant state):
+    ``K_d = M^{-1} B' (I - (A - B K)')^{-1} P E``.
+
+    Parameters
+    ----------
+    ad, bd, qd, rd : ndarray
+        Discrete model and (discrete) weights.
+    e : (n, q) ndarray
+        How the disturbance enters one step.
+
+    Returns
+    -------
+    k : (p, n) ndarray
+    k_d : (p, q) ndarray
+    p : (n, n) ndarray
+
+    Raises
+    ------
+    ConfigError
+        No stabilising solution.
+    """
+    ad = np.asarray(ad, dtype=float)
+    bd = np.asarray(bd, dtype=float)
+    e = np.asarray(e, dtype=float).reshape(ad.shape[0], -1)
+    try:
+        p = scipy.linalg.solve_discrete_are(ad, bd, qd, rd)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        raise ConfigError(f"lqt: no stabilising stationary law: {exc}") from exc
+    p = 0.5 * (p + p.T)
+    mm = rd + bd.T @ p @ bd
+    k = np.linalg.solve(mm, bd.T @ p @ ad)
+    phi = ad - bd @ k
+    if np.max(np.abs(np.linalg.eigvals(phi))) >= 1.0:
+        raise ConfigError("lqt: stationary closed loop is not stable (check the weights)")
+    k_d = np.linalg.solve(mm, bd.T @ np.linalg.solve(np.eye(ad.shape[0]) - phi.T, p @ e))
+    return k, k_d, p

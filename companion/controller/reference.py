@@ -55,6 +55,8 @@ __all__ = [
     "sigmoid_profile",
     "ReferenceShape",
     "SigmoidSegment",
+    "SampledSegment",
+    "OffsetSegment",
     "LandingReference",
     "Slope",
     "GearGeometry",
@@ -166,6 +168,76 @@ class SigmoidSegment:
             t = np.atleast_1d(np.asarray(t, dtype=float))
             return np.full(t.shape, self.y0), np.zeros(t.shape), np.zeros(t.shape)
         return sigmoid_profile(t, self.t_start_s, self.t_end_s, self.y0, self.yd, self.alpha_1_s, self.beta)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class SampledSegment:
+    """A channel reference given on the loop grid (a planned attitude history, see :mod:`.lateral`).
+
+    ``values[k]`` is the reference at ``t_start_s + k dt_s``; before the grid it holds ``values[0]``,
+    after it ``values[-1]``; in between it is interpolated linearly (derivatives: central
+    differences of the samples, interpolated).
+
+    Attributes
+    ----------
+    t_start_s, dt_s : float
+    values : (K,) ndarray
+    """
+
+    t_start_s: float
+    dt_s: float
+    values: np.ndarray
+
+    def __post_init__(self) -> None:
+        v = np.array(self.values, dtype=float).ravel()
+        if v.size < 2 or not np.all(np.isfinite(v)):
+            raise ConfigError("sampled reference: expected at least 2 finite samples")
+        v.setflags(write=False)
+        object.__setattr__(self, "values", v)
+
+    @property
+    def y0(self) -> float:
+        return float(self.values[0])
+
+    @property
+    def yd(self) -> float:
+        return float(self.values[-1])
+
+    @property
+    def t_end_s(self) -> float:
+        return self.t_start_s + (self.values.size - 1) * self.dt_s
+
+    def evaluate(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Value and first/second derivatives at ``t`` (zero derivatives outside the grid)."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        grid = self.t_start_s + self.dt_s * np.arange(self.values.size)
+        d1 = np.gradient(self.values, self.dt_s)
+        d2 = np.gradient(d1, self.dt_s)
+        inside = (t >= grid[0]) & (t <= grid[-1])
+        y = np.interp(t, grid, self.values)
+        return y, np.where(inside, np.interp(t, grid, d1), 0.0), np.where(inside, np.interp(t, grid, d2), 0.0)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class OffsetSegment:
+    """``base + offset``: the lateral mode's height reference (altitude sigmoid + the change of the
+    height above the slope that the planned horizontal motion causes, see :mod:`.lateral`)."""
+
+    base: SigmoidSegment
+    offset: SampledSegment
+
+    @property
+    def y0(self) -> float:
+        return self.base.y0 + self.offset.y0
+
+    @property
+    def yd(self) -> float:
+        return self.base.yd + self.offset.yd
+
+    def evaluate(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        a = self.base.evaluate(t)
+        b = self.offset.evaluate(t)
+        return a[0] + b[0], a[1] + b[1], a[2] + b[2]
 
 
 @dataclass(frozen=True, slots=True)
@@ -417,7 +489,10 @@ def hold_reference(y_hold: Sequence[float], t0_s: float) -> LandingReference:
 
 def plan_landing_reference(y0: Sequence[float], slope: Slope, gear: GearGeometry, t0_s: float, duration_s: float,
                            shapes: Sequence[ReferenceShape], *, margin_m: float = 0.01,
-                           n_check: int = 2001, beta_step: float = 0.25) -> LandingReference:
+                           n_check: int = 2001, beta_step: float = 0.25,
+                           attitude: tuple[SampledSegment, SampledSegment, float] | None = None,
+                           height_beta: float | None = None,
+                           height_offset: SampledSegment | None = None) -> LandingReference:
     """Plan height and attitude together from the current outputs to touchdown at ``t0 + duration``.
 
     Parameters
@@ -436,6 +511,14 @@ def plan_landing_reference(y0: Sequence[float], slope: Slope, gear: GearGeometry
         Samples of the clearance check.
     beta_step : float
         Increment of the height ``beta`` while searching for a feasible plan.
+    attitude : (roll, pitch, t_match_s), optional
+        Planned roll and pitch histories (lateral mode, :mod:`.lateral`) replacing the sigmoids of
+        channels 1 and 2, and the time from which they equal the slope attitude.
+    height_beta : float, optional
+        Start the search at this height ``beta`` instead of ``shapes[0].beta``.
+    height_offset : SampledSegment, optional
+        Added to the height sigmoid (:class:`OffsetSegment`); the sigmoid then runs from
+        ``y0[0] - offset.y0`` to ``h_td - offset.yd`` (the altitude profile).
 
     Returns
     -------
@@ -472,14 +555,24 @@ def plan_landing_reference(y0: Sequence[float], slope: Slope, gear: GearGeometry
     tf = t0_s + duration_s
     t_match = t0_s
     for i in (1, 2, 3):
-        if y0[i] != yd[i]:
+        if y0[i] != yd[i] and (attitude is None or i == 3):
             t_match = max(t_match, t0_s + shapes[i].end_fraction * duration_s)
+    if attitude is not None:
+        t_match = max(t_match, float(attitude[2]))
     sh_h = shapes[0]
     t_h = (sh_h.end_fraction - sh_h.start_fraction) * duration_s
     beta_max = 0.5 * sh_h.alpha_1_s * t_h  # mid-point of the height transition at tf
-    beta = sh_h.beta
+    beta = sh_h.beta if height_beta is None else min(float(height_beta), beta_max)
+    y0_b, yd_b = list(y0), list(yd)
+    if height_offset is not None:
+        y0_b[0] -= height_offset.y0
+        yd_b[0] -= height_offset.yd
     while True:
-        segs = _segments(y0, yd, t0_s, duration_s, shapes, beta)
+        segs = _segments(y0_b, yd_b, t0_s, duration_s, shapes, beta)
+        if height_offset is not None:
+            segs = (OffsetSegment(segs[0], height_offset),) + segs[1:]
+        if attitude is not None:
+            segs = (segs[0], attitude[0], attitude[1], segs[3])
         _, dh, _ = segs[0].evaluate(tf - 1e-9)
         ref = LandingReference(t0_s, tf, segs, h_td, float(-dh[0]), t_match, beta)
         rep = check_clearance(ref, slope, gear, n_samples=n_check)

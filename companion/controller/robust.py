@@ -172,7 +172,7 @@ class RobustCompensator:
         return self.a.shape[0]
 
 
-def design_rc(model: LinearModel, f_rad_s: float, dt_s: float) -> RobustCompensator:
+def design_rc(model: LinearModel, f_rad_s: float, dt_s: float, *, order: int | None = None) -> RobustCompensator:
     """Build the RC of a SISO channel.
 
     Parameters
@@ -183,6 +183,11 @@ def design_rc(model: LinearModel, f_rad_s: float, dt_s: float) -> RobustCompensa
         ``f`` of (20), rad/s (> 0).
     dt_s : float
         Loop period, s.
+    order : int, optional
+        Order of the robust filter ``F = (f/(s+f))^order``; default (and minimum) the relative
+        degree ``d`` as in (20). One more than ``d`` makes ``F D/N`` strictly proper, so white
+        measurement noise on ``y`` is not passed at full gain ``f^d`` (used for the lateral channels,
+        whose output is the measured velocity).
 
     Raises
     ------
@@ -202,19 +207,24 @@ def design_rc(model: LinearModel, f_rad_s: float, dt_s: float) -> RobustCompensa
     d = mfd.relative_degree
     if d < 1:
         raise ConfigError(f"rc: expected a strictly proper channel (relative degree >= 1), got {d}")
+    o = d if order is None else int(order)
+    if o < d:
+        raise ConfigError(f"rc: filter order {o} is below the relative degree {d} (F D/N not proper)")
     if mfd.num.size > 1:
         z = np.roots(mfd.num)
         if np.any(z.real >= -1e-9):
             raise ConfigError(f"rc: channel is not minimum phase (zeros {z.tolist()}); Assumption 2 fails")
     lead = mfd.num[0]
-    fpoly = np.real(np.poly([-f] * d))                  # (s + f)^d
-    den = np.polymul(fpoly, mfd.num) / lead            # monic, degree n
-    num_y = -(f ** d) * mfd.den / lead                 # degree n (biproper)
-    num_u = (f ** d) * mfd.num / lead                  # degree n - d
+    fpoly = np.real(np.poly([-f] * o))                  # (s + f)^o
+    den = np.polymul(fpoly, mfd.num) / lead            # monic, degree n + o - d
+    num_y = -(f ** o) * mfd.den / lead                 # degree n (biproper for o = d)
+    num_u = (f ** o) * mfd.num / lead                  # degree n - d
     width = den.size
     nums = np.zeros((2, width))
     nums[0, width - num_y.size:] = num_y
     nums[1, width - num_u.size:] = num_u
+    while nums.shape[1] > 1 and not np.any(nums[:, 0]):  # strictly proper in both paths (order > d):
+        nums = nums[:, 1:]                                   # drop exact leading zeros (tf2ss warns)
     a_s, b_s, c_s, d_s = scipy.signal.tf2ss(nums, den)  # SIMO (1 input, outputs y-path, u-path) ...
     a_r, b_r, c_r, d_r = a_s.T, c_s.T, b_s.T, d_s.T      # ... its dual is the MISO filter (y, u) -> v
     if abs(d_r[0, 1]) > 1e-12 * max(1.0, abs(d_r[0, 0])):
@@ -263,7 +273,7 @@ def rc_step(rc: RobustCompensator, x: np.ndarray, u_prev: float, y_prev: float, 
 def rc_continuous_response(rc: RobustCompensator, w_rad_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``G_vy(jw) = -F D/N`` and ``G_vu(jw) = F`` (complex, (k,))."""
     s = 1j * np.asarray(w_rad_s, dtype=float)
-    d = rc.mfd.relative_degree
+    d = rc.order - (rc.mfd.num.size - 1)    # filter order (realisation order = order + deg N)
     fs = (rc.f_rad_s / (s + rc.f_rad_s)) ** d
     return -fs * np.polyval(rc.mfd.den, s) / np.polyval(rc.mfd.num, s), fs
 

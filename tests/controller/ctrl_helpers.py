@@ -26,6 +26,9 @@ def gear() -> GearGeometry:
 
 
 def config(**kw) -> ControllerConfig:
+    """The paper's height + attitude mode: :class:`QuadPlant` has no horizontal motion, so the
+    lateral mode (``lateral_enabled``, on by default) is tested in ``test_ctrl_lateral*.py``."""
+    kw.setdefault("lateral_enabled", False)
     return default_config(paper_vehicle(), **kw)
 
 

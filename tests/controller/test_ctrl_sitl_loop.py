@@ -44,7 +44,8 @@ def _fly(*, rc_on: bool, true=None, roll_deg: float = 0.0, latency_s: float = 0.
     tau_rp, tau_y = sitl_rate.RATE_LOOP_TAU_S, sitl_rate.YAW_RATE_LOOP_TAU_S
     veh = VehicleParams(mass_kg=nom.mass_kg, hover_thrust_norm=nom.hover_thrust_norm, arm_length_m=nom.arm_length_m,
                         inertia_kg_m2=nom.inertia_kg_m2, rate_tau_s=(tau_rp, tau_rp, tau_y))
-    ctrl = Controller(default_config(veh, rc_enabled=rc_on, latency_s=latency_s), Slope(math.radians(roll_deg)),
+    ctrl = Controller(default_config(veh, rc_enabled=rc_on, latency_s=latency_s, lateral_enabled=False),
+                      Slope(math.radians(roll_deg)),
                       GearGeometry(nom.gear_feet_frd_m))
     queue: deque[tuple[float, RateThrustSetpoint]] = deque()
     sp_cur = RateThrustSetpoint(0.0, 0.0, 0.0, nom.hover_thrust_norm)
