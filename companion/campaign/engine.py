@@ -104,7 +104,7 @@ def _client(spec: ClusterSpec, dask: Any, distributed: Any) -> Iterator[Any]:
         return
     with dask.config.set({"distributed.scheduler.allowed-failures": spec.retries}):
         cluster = distributed.LocalCluster(n_workers=spec.n_workers, threads_per_worker=1,
-                                           processes=spec.processes, dashboard_address=None,
+                                           processes=spec.processes, dashboard_address="127.0.0.1:0",
                                            silence_logs=logging.ERROR)
         try:
             client = distributed.Client(cluster)
