@@ -14,6 +14,9 @@ from typing import Protocol
 
 
 class Clock(Protocol):
+    #: True when time passes by itself (work done between awaits costs clock time).
+    realtime: bool
+
     def now_ns(self) -> int: ...
 
     async def sleep_until(self, t_ns: int) -> None: ...
@@ -26,6 +29,8 @@ class MonotonicClock:
     loop jitter by up to a millisecond. We sleep to ``spin_ns`` before the deadline and then yield
     (``asyncio.sleep(0)``) until it arrives, which keeps other tasks running.
     """
+
+    realtime = True
 
     def __init__(self, spin_ns: int = 1_200_000) -> None:
         self._spin_ns = spin_ns
@@ -47,6 +52,8 @@ class ManualClock:
     ``sleep_until`` parks the caller on a future that is resolved once simulated time reaches its
     deadline; waiters are woken in deadline order (ties in arrival order), so runs are deterministic.
     """
+
+    realtime = False
 
     def __init__(self, t0_ns: int = 0) -> None:
         self._t_ns = t0_ns

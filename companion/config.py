@@ -57,9 +57,12 @@ class LinkConfig:
 @dataclass(frozen=True)
 class LoopConfig:
     rate_hz: float = 250.0                     # control loop rate
+    realtime_priority: int = 0                 # 1-98: SCHED_FIFO priority of the control thread (CAP_SYS_NICE); 0: normal
+    gc_freeze: bool = True                     # freeze the startup heap before the loop (no long GC pauses in flight)
 
     def __post_init__(self) -> None:
         _check_range("loop", self, "rate_hz", 20.0, 1000.0)
+        _check_range("loop", self, "realtime_priority", 0, 98)
 
     @property
     def period_ns(self) -> int:
@@ -85,7 +88,8 @@ class MissionConfig:
     max_start_height_m: float = 5.0
     max_start_tilt_deg: float = 10.0
     cut_thrust: float = 0.05                   # after touchdown (<= MPC_MANTHR_MIN + 0.01 for PX4's land detector)
-    touchdown_hold_s: float = 0.3              # after touchdown, ramp to cut_thrust over this time
+    touchdown_hold_s: float = 0.05             # gear down: ramp to cut_thrust over this time (longer: it bounces and slides)
+    touchdown_timeout_hold_s: float = 0.5      # no contact seen by tf + touchdown_timeout_s: the slower ramp
     touchdown_detect_m: float = 0.004          # from tf on: touchdown once height <= touchdown height + this
     touchdown_timeout_s: float = 0.5           # ... or this long after tf, whichever comes first
     disarm_timeout_s: float = 6.0              # wait this long for PX4's auto-disarm, then disarm explicitly
@@ -93,9 +97,14 @@ class MissionConfig:
     landing_point_ne_m: tuple[float, float] | None = None   # PX4 local NED; None: where the takeover happens
     reposition_tolerance_m: float = 0.15       # full mission: "above the landing point" within this
     offboard_ack_timeout_s: float = 2.0
+    plan_lead_s: float = 0.25                  # the landing plan is solved this long before t0 (off the tick)
+    plan_worker: str = "process"               # real time: solve it in a worker "process", a "thread", or "inline"
 
     def __post_init__(self) -> None:
         _check_range("mission", self, "prestream_s", 1.0, 10.0)
+        _check_range("mission", self, "plan_lead_s", 0.0, 2.0)
+        if self.plan_worker not in ("process", "thread", "inline"):
+            raise ConfigError(f"mission.plan_worker = {self.plan_worker!r}: expected 'process', 'thread' or 'inline'")
         _check_range("mission", self, "settle_s", 0.0, 3600.0)
         _check_range("mission", self, "landing_duration_s", 0.5, 30.0)
         _check_range("mission", self, "min_start_height_m", 0.05, 10.0)
@@ -105,6 +114,7 @@ class MissionConfig:
         _check_range("mission", self, "max_start_tilt_deg", 0.5, 45.0)
         _check_range("mission", self, "cut_thrust", 0.0, 0.2)
         _check_range("mission", self, "touchdown_hold_s", 0.0, 5.0)
+        _check_range("mission", self, "touchdown_timeout_hold_s", 0.0, 5.0)
         _check_range("mission", self, "touchdown_detect_m", 0.0, 0.2)
         _check_range("mission", self, "touchdown_timeout_s", 0.0, 5.0)
         _check_range("mission", self, "disarm_timeout_s", 0.5, 60.0)

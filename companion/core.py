@@ -65,10 +65,13 @@ class FlightCore:
         self.tf_s: float | None = None
         self.cut_start_s: float | None = None
         self.cut_from_thrust = 0.0
+        self.cut_hold_s = cfg.mission.touchdown_hold_s
         self.last_att_rx_ns: int | None = None
         self.last_setpoint: RateThrustSetpoint | None = None
         self.fault: str | None = None
         self.ticks = 0
+        self.plan_request: Any = None      # pending "plan" (a PlanRequest) until "land"
+        self.planned: tuple[Any, Any] | None = None   # (request, LandingPlan) once computed
 
     # ------------------------------------------------------------------ inputs
     def on_sample(self, sample: Sample, t_ns: int) -> None:
@@ -77,7 +80,9 @@ class FlightCore:
 
     def command(self, name: str, t_ns: int, **args: Any) -> None:
         """Mission commands: ``hold`` (start holding here), ``rewarm`` (OFFBOARD engaged: restart
-        the filters from the current estimate), ``land`` (plan t0 = now), ``abort``."""
+        the filters from the current estimate), ``plan`` (snapshot for a landing at
+        ``t0 = now + lead_s``), ``land`` (install that plan; without a ``plan`` before: plan with
+        t0 = now), ``abort``."""
         t_s = t_ns * 1e-9
         if name == "hold":
             est = self.estimator.estimate()
@@ -88,18 +93,42 @@ class FlightCore:
                 self.estimator.landing_point_ne = (tuple(lp) if lp is not None else
                                                    (est.pos_ned_m[0], est.pos_ned_m[1]))
             self.phase = Phase.HOLD
-        elif name == "land":
+        elif name == "plan":
+            # snapshot the filters now for a landing that starts lead_s later; the solve runs in
+            # compute_plan (a worker thread in real time), "land" installs it at a tick boundary
             est = self.estimator.estimate()
             if est is None:
-                raise RuntimeError("land requested before the first estimate")
+                raise RuntimeError("plan requested before the first estimate")
+            lead = float(args.get("lead_s", 0.0))
             try:
-                plan = self.controller.plan(est, t_s)
-            except (ValueError, ArithmeticError) as exc:   # PlanError is a ValueError
-                self.fault = f"landing plan failed: {exc}"
-                self.phase = Phase.ABORTED
+                self.plan_request = self.controller.plan_request(est, t_s + lead)
+            except (ValueError, ArithmeticError) as exc:
+                self.plan_request = None
+                self._plan_failed(exc)
                 return
-            self.t0_s = t_s
-            self.tf_s = float(getattr(plan, "tf_s", t_s + self.cfg.mission.landing_duration_s))
+            self.planned = None
+        elif name == "land":
+            if self.plan_request is None:
+                # no "plan" before (older logs, direct use): plan from here, t0 = now
+                est = self.estimator.estimate()
+                if est is None:
+                    raise RuntimeError("land requested before the first estimate")
+                try:
+                    self.plan_request = self.controller.plan_request(est, t_s)
+                except (ValueError, ArithmeticError) as exc:
+                    self._plan_failed(exc)
+                    return
+            try:
+                plan = self.compute_plan()
+            except (ValueError, ArithmeticError) as exc:   # PlanError is a ValueError
+                self._plan_failed(exc)
+                return
+            finally:
+                self.plan_request = None
+                self.planned = None
+            self.controller.install_plan(plan)
+            self.t0_s = float(plan.t0_s)
+            self.tf_s = float(plan.tf_s)
             self.phase = Phase.LANDING
         elif name == "rewarm":
             # once PX4 is in OFFBOARD our setpoints drive the vehicle: restart the observer and
@@ -113,6 +142,27 @@ class FlightCore:
         else:
             raise ValueError(f"unknown core command {name!r}")
 
+    def compute_plan(self) -> Any:
+        """Solve the pending ``plan`` request (heavy, writes nothing the tick reads: a worker thread
+        may run it while the loop ticks). Idempotent; ``land`` calls it if nobody did."""
+        req = self.plan_request
+        if req is None:
+            raise RuntimeError("no plan requested")
+        planned = self.planned
+        if planned is None or planned[0] is not req:
+            planned = (req, self.controller.compute_plan(req))
+            self.planned = planned
+        return planned[1]
+
+    def set_plan(self, req: Any, plan: Any) -> None:
+        """Hand in a plan solved elsewhere (the plan worker) for the pending request ``req``."""
+        if req is self.plan_request:
+            self.planned = (req, plan)
+
+    def _plan_failed(self, exc: BaseException) -> None:
+        self.fault = f"landing plan failed: {exc}"
+        self.phase = Phase.ABORTED
+
     # -------------------------------------------------------------------- tick
     def tick(self, t_ns: int) -> TickResult:
         self.ticks += 1
@@ -125,17 +175,20 @@ class FlightCore:
             self.fault = fault
             self.phase = Phase.ABORTED
             return TickResult(None, self.phase, est, None, fault)
-        if self.phase == Phase.LANDING and self.tf_s is not None and t_s >= self.tf_s and (
-                est.height_m - self.controller.touchdown_height_m <= self.cfg.mission.touchdown_detect_m
-                or t_s >= self.tf_s + self.cfg.mission.touchdown_timeout_s):
-            # touchdown: at or after tf, once the gear is down (or the wait is over), cut thrust so
-            # PX4's land detector fires (thrust <= MPC_MANTHR_MIN + 0.01)
-            self.phase = Phase.CUT
-            self.cut_start_s = t_s
-            self.cut_from_thrust = self.last_setpoint.thrust_norm if self.last_setpoint else 0.0
+        if self.phase == Phase.LANDING and self.tf_s is not None and t_s >= self.tf_s:
+            m = self.cfg.mission
+            down = est.height_m - self.controller.touchdown_height_m <= m.touchdown_detect_m
+            if down or t_s >= self.tf_s + m.touchdown_timeout_s:
+                # touchdown: at or after tf, once the gear is down (or the wait is over), cut thrust
+                # so PX4's land detector fires (thrust <= MPC_MANTHR_MIN + 0.01); quickly when the
+                # gear is down (a slow ramp lifts the vehicle off again: it bounces and slides)
+                self.phase = Phase.CUT
+                self.cut_start_s = t_s
+                self.cut_hold_s = m.touchdown_hold_s if down else m.touchdown_timeout_hold_s
+                self.cut_from_thrust = self.last_setpoint.thrust_norm if self.last_setpoint else 0.0
         if self.phase == Phase.CUT:
             assert self.cut_start_s is not None
-            hold = self.cfg.mission.touchdown_hold_s
+            hold = self.cut_hold_s
             a = 1.0 if hold <= 0 else min(1.0, (t_s - self.cut_start_s) / hold)
             thrust = (1 - a) * self.cut_from_thrust + a * self.cfg.mission.cut_thrust
             sp = RateThrustSetpoint(0.0, 0.0, 0.0, min(thrust, self.cut_from_thrust) if a < 1 else

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import asyncio
 import enum
+import gc
 import logging
+import os
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
@@ -77,3 +79,39 @@ async def run_fixed_rate(clock: Clock, period_ns: int, tick: TickFn, *,
             skipped = (end - deadline) // period_ns + 1
             stats.missed += skipped
             deadline += skipped * period_ns
+
+
+def prepare_runtime(realtime_priority: int = 0, gc_freeze: bool = True) -> Callable[[], None]:
+    """Make this thread fit to run the control loop; returns the function that undoes it.
+
+    - ``gc_freeze``: collect once, then move every object alive now (modules, models, the plan
+      worker's buffers) into the permanent generation, so in-flight collections only walk what
+      the flight allocates (a full collection of the startup heap is ~10 ms: two missed ticks).
+    - ``realtime_priority`` 1-98: SCHED_FIFO for this thread (threads started later inherit it),
+      so other processes on the companion computer cannot preempt a tick. Needs root or
+      CAP_SYS_NICE; without them a warning, and the loop runs at normal priority.
+    """
+    undo: list[Callable[[], None]] = []
+    if gc_freeze:
+        gc.collect()
+        gc.freeze()
+        undo.append(gc.unfreeze)
+    if realtime_priority > 0:
+        try:
+            old = (os.sched_getscheduler(0), os.sched_getparam(0))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(realtime_priority))
+        except (OSError, AttributeError) as exc:
+            log.warning("loop.realtime_priority = %d: cannot switch to SCHED_FIFO (%s); "
+                        "running at normal priority", realtime_priority, exc)
+        else:
+            log.info("control loop at SCHED_FIFO priority %d", realtime_priority)
+            undo.append(lambda: os.sched_setscheduler(0, old[0], old[1]))
+
+    def restore() -> None:
+        while undo:
+            try:
+                undo.pop()()
+            except OSError as exc:   # pragma: no cover - restoring the policy we had cannot fail
+                log.warning("restoring the scheduling policy: %s", exc)
+
+    return restore

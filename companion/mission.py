@@ -24,11 +24,32 @@ from companion.core import FlightCore, Phase, TickResult
 from companion.errors import CommandRejected, FailsafeError, LinkError, LinkTimeout
 from companion.link.base import (PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_AUTO_TAKEOFF, PX4_MAIN_AUTO,
                                  PX4_MAIN_OFFBOARD, AutopilotLink)
-from companion.loop import LoopStats, run_fixed_rate
+from companion.loop import LoopStats, prepare_runtime, run_fixed_rate
+from companion.planning import PlanWorker, PlanWorkerError
 from companion.recording.base import NullRecorder, Recorder
 from companion.types import VehicleStatus
 
 log = logging.getLogger(__name__)
+
+#: GIL switch interval while a worker thread solves the landing plan: the control task waits at most
+#: about this long for the interpreter (CPython's default is 5 ms, longer than a 250 Hz period).
+PLAN_SWITCH_INTERVAL_S = 0.0002
+
+
+def _resolve(fut: asyncio.Future[None]) -> None:
+    if not fut.done():
+        fut.set_result(None)
+
+
+async def _in_thread(fn: Any) -> Any:
+    """Run ``fn`` in a worker thread with a short GIL switch interval (restored afterwards)."""
+    import sys
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(min(old, PLAN_SWITCH_INTERVAL_S))
+    try:
+        return await asyncio.to_thread(fn)
+    finally:
+        sys.setswitchinterval(old)
 
 MAV_LANDED_STATE_ON_GROUND = 1
 MAV_LANDED_STATE_IN_AIR = 2
@@ -90,6 +111,9 @@ class Mission:
         self.on_tick = None   # optional callback(TickResult, t_ns) for the demo's metrics
         self.preflight_hook = None   # optional async fn(mission) run after connecting (param checks)
         self._gpi: dict[str, Any] | None = None
+        self._planner: PlanWorker | None = None
+        self._after_tick: list[asyncio.Future[None]] = []
+        self._restore_runtime: Any = None
 
     # ---------------------------------------------------------------- plumbing
     def _set_state(self, state: str, **info: Any) -> None:
@@ -113,7 +137,23 @@ class Mission:
         self.rec.log("/core/command", t, {"name": name, "args": json.dumps(args)})
         self.core.command(name, t, **args)
 
+    async def _command_after_tick(self, name: str, **args: Any) -> None:
+        """Run a core command just after the next tick, so its cost (installing a plan: ~0.5 ms)
+        lands in the slack before the following deadline instead of delaying a tick."""
+        if self._loop_task is not None and not self._loop_task.done():
+            fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+            self._after_tick.append(fut)
+            while not fut.done():
+                self._raise_if_failed()
+                await asyncio.wait({fut, self._loop_task}, return_when=asyncio.FIRST_COMPLETED)
+        self._command(name, **args)
+
     def _tick(self, t_ns: int) -> bool:
+        if self._after_tick:
+            waiters, self._after_tick = self._after_tick, []
+            for fut in waiters:
+                if not fut.done():
+                    fut.get_loop().call_soon(_resolve, fut)
         rec = self._recording
         if rec:
             self.rec.log("/core/tick", t_ns, {"t_ns": t_ns})
@@ -200,6 +240,13 @@ class Mission:
         self.link.add_message_listener(self.rec.log_mavlink)
         self.link.add_message_listener(self._on_message)
         result = MissionResult(Outcome.ABORTED, loop=self.stats)
+        if self.cfg.mission.plan_worker == "process" and getattr(self.clock, "realtime", False):
+            self._planner = PlanWorker(self.cfg, rc_enabled=self.core.controller_rc_enabled)
+            try:
+                await self._planner.start()     # the child imports and builds while we connect
+            except OSError as exc:
+                log.warning("cannot start the plan worker (%s): plans are solved in a thread", exc)
+                self._planner = None
         try:
             await self._fly(takeover, result)
             result.outcome = Outcome.LANDED
@@ -214,6 +261,12 @@ class Mission:
             await self._hand_over(result.reason)
         finally:
             await self._stop_loop()
+            if self._planner is not None:
+                await self._planner.close()
+                self._planner = None
+            if self._restore_runtime is not None:
+                self._restore_runtime()
+                self._restore_runtime = None
             result.t0_s, result.tf_s = self.core.t0_s, self.core.tf_s
             result.rejected = dict(self.core.estimator.rejected)
         return result
@@ -234,6 +287,8 @@ class Mission:
         lp = cfg.mission.landing_point_ne_m
         self._command("hold", **({"landing_point_ne": list(lp)} if lp is not None else {}))
         self._set_state("prestream")
+        if getattr(self.clock, "realtime", False):
+            self._restore_runtime = prepare_runtime(cfg.loop.realtime_priority, cfg.loop.gc_freeze)
         self._loop_task = asyncio.create_task(
             run_fixed_rate(self.clock, cfg.loop.period_ns, self._tick, stats=self.stats,
                            on_timing=self._on_timing), name="control-loop")
@@ -248,10 +303,11 @@ class Mission:
         except LinkTimeout as exc:
             raise FailsafeError(f"offboard rejected: no COMMAND_ACK ({exc})") from exc
         await self._wait_for(self._in_offboard, cfg.mission.offboard_ack_timeout_s, "OFFBOARD in HEARTBEAT")
-        self._command("rewarm")
+        await self._command_after_tick("rewarm")
         self._set_state("settle", seconds=cfg.mission.settle_s)
-        await self._watch(cfg.mission.settle_s)
-        self._command("land")
+        lead = cfg.mission.plan_lead_s
+        await self._watch(max(0.0, cfg.mission.settle_s - lead))
+        await self._plan_landing(lead)
         self._set_state("landing", t0_s=self.core.t0_s, tf_s=self.core.tf_s)
         if self.core.phase is Phase.ABORTED:
             raise FailsafeError(self.core.fault or "landing plan failed")
@@ -261,6 +317,60 @@ class Mission:
         self._set_state("touchdown")
         await self._wait_disarm()
         self._set_state("disarmed")
+
+    async def _plan_landing(self, lead_s: float) -> None:
+        """Plan the landing off the control tick and install it at t0.
+
+        ``plan`` snapshots the filters for t0 = now + lead_s; the solve (tens of ms in lateral mode)
+        runs in a worker thread in real time, so no tick waits for it, and in the calling task in
+        lockstep (simulated time stands still meanwhile). ``land`` installs the plan once the clock
+        reaches t0. A solve that finishes after t0 is re-requested (up to twice), then done inline.
+        """
+        period_s = self.cfg.loop.period_ns * 1e-9
+        for attempt in range(3):
+            await self._command_after_tick("plan", lead_s=lead_s)
+            if self.core.phase is Phase.ABORTED:
+                raise FailsafeError(self.core.fault or "landing plan failed")
+            req = self.core.plan_request
+            t0_ns = int(round(req.t0_s * 1e9))
+            try:
+                await self._solve_plan(req)
+            except (ValueError, ArithmeticError):
+                pass    # "land" solves again and reports the failure as a core fault
+            late_s = (self.clock.now_ns() - t0_ns) * 1e-9
+            if late_s <= period_s:
+                break
+            log.warning("landing plan ready %.0f ms after its t0 (attempt %d): re-planning",
+                        late_s * 1e3, attempt + 1)
+            self.rec.log("/mission/event", self.clock.now_ns(),
+                         {"event": "plan_late", "late_s": late_s, "attempt": attempt + 1})
+            if attempt == 1:
+                lead_s = 0.0        # last try: plan and install on this tick, whatever it costs
+        self._raise_if_failed()
+        while self.clock.now_ns() < t0_ns:
+            self._raise_if_failed()
+            await self.clock.sleep_until(t0_ns)
+        await self._command_after_tick("land")
+
+    async def _solve_plan(self, req: Any) -> None:
+        """Solve the pending plan where ``mission.plan_worker`` says (inline in lockstep)."""
+        how = self.cfg.mission.plan_worker if getattr(self.clock, "realtime", False) else "inline"
+        if how == "process" and self._planner is not None:
+            try:
+                lp = await self._planner.solve(req)
+            except PlanWorkerError as exc:
+                log.warning("%s: solving the landing plan in this process", exc)
+                self.rec.log("/mission/event", self.clock.now_ns(), {"event": "plan_worker_failed",
+                                                                     "reason": str(exc)})
+                await self._planner.close()
+                self._planner = None
+                await _in_thread(self.core.compute_plan)
+                return
+            self.core.set_plan(req, lp)
+        elif how in ("process", "thread"):
+            await _in_thread(self.core.compute_plan)
+        else:
+            self.core.compute_plan()
 
     async def _wait_disarm(self) -> None:
         """Wait for PX4's land detector + COM_DISARM_LAND; disarm explicitly if it does not come."""

@@ -109,7 +109,7 @@ from companion.controller.robust import RobustCompensator, delay_taps, design_rc
 from companion.errors import ConfigError, DimensionError
 from companion.types import RateThrustSetpoint, StateEstimate
 
-__all__ = ["Controller", "Diagnostics", "LandingPlan", "PHASE_BEFORE", "PHASE_TRACKING", "PHASE_AFTER",
+__all__ = ["Controller", "Diagnostics", "LandingPlan", "PlanRequest", "PHASE_BEFORE", "PHASE_TRACKING", "PHASE_AFTER",
            "LATERAL_AXES", "LATERAL_DIAG_FIELDS"]
 
 PHASE_BEFORE = 0    # before t0 (or holding without a plan)
@@ -198,6 +198,22 @@ class Diagnostics:
 
 
 @dataclass(frozen=True, slots=True, eq=False)
+class PlanRequest:
+    """Everything :meth:`Controller.compute_plan` reads from the controller's changing state.
+
+    Taken by :meth:`Controller.plan_request` on the control thread; the heavy solve then runs from
+    it alone (in a worker thread in real time), so the plan is a pure function of the request and
+    replays bit for bit.
+    """
+
+    estimate: StateEstimate
+    t0_s: float
+    y0: tuple[float, float, float, float]
+    x0: dict[str, tuple[float, float, float, float, float]] | None = None
+    hover_eff: float = 0.0
+
+
+@dataclass(frozen=True, slots=True, eq=False)
 class LandingPlan:
     """Result of :meth:`Controller.plan`.
 
@@ -220,6 +236,8 @@ class LandingPlan:
     clearance: ClearanceReport
     lateral: tuple[AxisLaw, AxisLaw] | None = None
     lateral_plan: LateralPlanResult | None = None
+    n_steps: int = 0
+    hover_eff: float | None = None     # lateral mode: the RC-corrected hover thrust the plan assumed
 
     @property
     def t0_s(self) -> float:
@@ -670,20 +688,41 @@ class Controller:
         ``N = round(duration_s / dt)``, with leg clearance kept (see :mod:`.reference`). Before
         ``t0`` the controller holds ``yhat(t0)``. Filters are not reset (warm start).
 
+        The same as ``install_plan(compute_plan(plan_request(estimate, t0_s)))``.
+
         Raises
         ------
         PlanError
             Invalid estimate, non-finite ``t0_s``, or leg clearance infeasible from this state.
         """
+        lp = self.compute_plan(self.plan_request(estimate, t0_s))
+        self.install_plan(lp)
+        return lp
+
+    def plan_request(self, estimate: StateEstimate, t0_s: float) -> PlanRequest:
+        """Snapshot what the plan needs from the filters now (cheap; call it on the control thread)."""
         self._check_estimate(estimate, "plan")
         if not math.isfinite(t0_s):
             raise PlanError(f"plan.t0_s: expected finite, got {t0_s!r}")
         y0 = self._outputs(estimate)
+        if not self._lateral:
+            return PlanRequest(estimate, float(t0_s), y0)
+        hover_eff = self._hover + (self._ch[0].vr if self._init and self._rc_enabled else 0.0)
+        return PlanRequest(estimate, float(t0_s), y0, self._lateral_state(estimate), hover_eff)
+
+    def compute_plan(self, req: PlanRequest) -> LandingPlan:
+        """Solve the landing plan of a :meth:`plan_request` (heavy: ~5 ms, ~45 ms in lateral mode).
+
+        Reads only the request and the controller's fixed models, writes nothing: safe to run in a
+        worker thread while :meth:`step` runs on the control thread.
+        """
         n = self._n_steps
         dur = n * self._dt
         cfg = self._config
+        t0_s, y0 = req.t0_s, req.y0
         if self._lateral:
-            return self._plan_lateral(estimate, float(t0_s), y0, n, dur)
+            assert req.x0 is not None
+            return self._plan_lateral(req.x0, req.hover_eff, t0_s, y0, n, dur)
         ref = plan_landing_reference(y0, self._slope, self._gear, float(t0_s), dur, self._shapes,
                                      margin_m=cfg.clearance_margin_m)
         t = t0_s + self._dt * np.arange(n + 1)
@@ -691,17 +730,21 @@ class Controller:
         plans = tuple(sweep(self.discrete[ch], cfg.channel(ch).q1, cfg.channel(ch).s1, cfg.channel(ch).r,
                             yr[:, i], float(t0_s), stationary=self.stationary[ch])
                       for i, ch in enumerate(CHANNELS))
-        lp = LandingPlan(ref, plans, check_clearance(ref, self._slope, self._gear))
+        return LandingPlan(ref, plans, check_clearance(ref, self._slope, self._gear), n_steps=n)
+
+    def install_plan(self, lp: LandingPlan) -> None:
+        """Make a computed plan the one in force (control thread; O(N) list copies)."""
         self._plan = lp
-        self._install(plans, float(t0_s), n)
-        return lp
+        if lp.hover_eff is not None and self._config.lateral.thrust_gain_from_hover:
+            self._rho = min(max(lp.hover_eff / self._hover, 0.5), 2.0)
+        self._install(lp.lqt, lp.t0_s, lp.n_steps, lp.lateral)
 
     #: Lateral mode: rounds of (lateral plan -> height delay for leg clearance) before giving up on
     #: consistency (the last lateral plan is then used with the last height reference).
     LATERAL_PLAN_ROUNDS = 4
 
-    def _plan_lateral(self, estimate: StateEstimate, t0: float, y0: tuple[float, float, float, float], n: int,
-                      dur: float) -> LandingPlan:
+    def _plan_lateral(self, x0: dict[str, tuple[float, float, float, float, float]], hover_eff: float, t0: float,
+                      y0: tuple[float, float, float, float], n: int, dur: float) -> LandingPlan:
         """Lateral mode of :meth:`plan`: altitude sigmoid + planned attitude histories + coupled LQTs.
 
         The height reference is the altitude sigmoid plus the change of the height above the slope
@@ -716,11 +759,9 @@ class Controller:
         dt = self._dt
         g = self._lat_g
         geo = self.lateral_geometry
-        x0 = self._lateral_state(estimate)
         sh = self._shapes[0]
         h_td = self._touchdown_height
         t = t0 + dt * np.arange(n + 1)
-        hover_eff = self._hover + (self._ch[0].vr if self._init and self._rc_enabled else 0.0)
         thrust_limit = cfg.limits.thrust_max_norm - lc.thrust_reserve_norm
         p_star, _ = geo.targets(0.0)
         off0 = float(geo.height_offset(x0["forward"][0], x0["right"][0], p_star))
@@ -776,12 +817,8 @@ class Controller:
         laws = axis_laws([res.plans[ax] for ax in AXES], [self.lateral_discrete[ax] for ax in AXES], g_arr,
                          weights, pre, post, post_ang)
         lat = (laws[0], laws[1])
-        lp = LandingPlan(ref, tuple(plans), check_clearance(ref, self._slope, self._gear), lat, res)
-        self._plan = lp
-        if lc.thrust_gain_from_hover:
-            self._rho = min(max(hover_eff / self._hover, 0.5), 2.0)
-        self._install(tuple(plans), t0, n, lat)
-        return lp
+        return LandingPlan(ref, tuple(plans), check_clearance(ref, self._slope, self._gear), lat, res,
+                           n_steps=n, hover_eff=hover_eff)
 
     def _sink_beta(self, z0: float, t0: float, dur: float, sink: float) -> float:
         """Smallest height ``beta >= shapes[0].beta`` whose sigmoid descends at least ``sink`` m/s at ``tf``

@@ -32,7 +32,9 @@ REPO = Path(__file__).resolve().parents[2]
 # --------------------------------------------------------------------------- stub controller
 @dataclass(frozen=True)
 class _StubPlan:
+    t0_s: float
     tf_s: float
+    h0: float
 
 
 class StubController:
@@ -56,8 +58,18 @@ class StubController:
         self.v = 0.0
 
     def plan(self, est, t_s: float) -> _StubPlan:
-        self.t0, self.h0 = t_s, est.height_m
-        return _StubPlan(t_s + self.dur)
+        lp = self.compute_plan(self.plan_request(est, t_s))
+        self.install_plan(lp)
+        return lp
+
+    def plan_request(self, est, t_s: float):
+        return (est.height_m, t_s)
+
+    def compute_plan(self, req) -> _StubPlan:
+        return _StubPlan(req[1], req[1] + self.dur, req[0])
+
+    def install_plan(self, lp) -> None:
+        self.t0, self.h0 = lp.t0_s, lp.h0
 
     def step(self, est, t_s: float):
         if self.t0 is None:
