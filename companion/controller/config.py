@@ -410,6 +410,15 @@ class LateralConfig:
     rc_f_rad_s : float
         Bandwidth of the lateral RC (equivalent disturbance acceleration from the measured velocity
         and the thrust direction), rad/s.
+    att_rc_f_rad_s : float or None
+        Bandwidth ``f`` of the roll and pitch RCs in the lateral mode, rad/s (None: the channels'
+        ``rc_f_rad_s``, 30; the paper mode always keeps those). The counter-roll swings the attitude
+        at ~1.5 rad/s and stops it ~0.15 s before touchdown; during the swing PX4's rate loop runs
+        ahead of the first-order + dead-time model by ~0.1 rad/s, which the RC rightly cancels, but
+        that equivalent disturbance vanishes within ~0.1 s when the rate stops. At f = 30 the RC's
+        estimate decays too slowly and pulls the attitude ~10 mrad short of the slope through the
+        match window (20°, lockstep SITL, mismatch "paper", seeds 0-5: 3.4 -> 1.7 mrad mean at
+        touchdown with f = 60; f = 90 landed late, 60 ms mean, and landed_ok 5/6, cause not studied).
     rc_order : int
         Order of its filter ``(f/(s+f))^order``: 1 or 2 (2 keeps velocity noise out).
     obs_pos_std_m, obs_vel_std_m_s : float
@@ -459,6 +468,7 @@ class LateralConfig:
     height_q1: float = 400.0
     rc_f_rad_s: float = 3.0
     rc_order: int = 2
+    att_rc_f_rad_s: float | None = 60.0
     obs_pos_std_m: float = 0.01
     obs_vel_std_m_s: float = 0.02
     obs_sample_s: float = 0.01
@@ -489,6 +499,8 @@ class LateralConfig:
             set_(self, nm, int(v))
         if self.rate_tau_s is not None:
             set_(self, "rate_tau_s", _tuple_of("lateral.rate_tau_s", self.rate_tau_s, 2, _positive))
+        if self.att_rc_f_rad_s is not None:
+            set_(self, "att_rc_f_rad_s", _positive("lateral.att_rc_f_rad_s", self.att_rc_f_rad_s))
         if self.rc_order > 2:
             raise ConfigError(f"lateral.rc_order: expected 1 or 2, got {self.rc_order!r}")
 

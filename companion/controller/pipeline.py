@@ -526,7 +526,8 @@ class Controller:
                 self.stationary[ch] = stationary_law(self.discrete[ch], cc.q1, cc.r)
                 self.observers[ch] = design_observer(model, self._dt, measured=cc.obs_measured,
                                                      poles=cc.obs_poles_rad_s)
-                self.compensators[ch] = design_rc(model, cc.rc_f_rad_s[0], self._dt)
+                f_att = cc.rc_f_rad_s[0] if lc.att_rc_f_rad_s is None else lc.att_rc_f_rad_s
+                self.compensators[ch] = design_rc(model, f_att, self._dt)
             except (ConfigError, DimensionError) as exc:
                 raise type(exc)(f"{ch} (lateral mode): {exc}") from exc
             self._ch[ci] = _Channel(self.observers[ch], self.compensators[ch])

@@ -51,6 +51,7 @@ def test_lateral_config_defaults_validate_and_reject_bad_values() -> None:
     cfg = default_config()
     assert cfg.lateral_enabled is True and isinstance(cfg.lateral, LateralConfig)
     for bad in (dict(q_pos_1_m2_s=-1.0), dict(match_window_s=0.0), dict(rc_order=3), dict(rc_order=True),
+                dict(att_rc_f_rad_s=0.0), dict(att_rc_f_rad_s=-30.0),
                 dict(rate_tau_s=(0.05,)), dict(max_excursion_m=math.nan), dict(thrust_gain_from_hover=1)):
         with pytest.raises((ConfigError, ValueError)):
             LateralConfig(**bad)
@@ -412,7 +413,9 @@ def test_rewarm_restarts_filters_wound_up_by_ignored_setpoints() -> None:
     attitude excursion than with the wound-up RC, and the wind estimate converges again."""
     out = {}
     for rewarm in (True, False):
-        ctrl = Controller(lateral_config(), Slope(math.radians(10)), GEAR)
+        # the channels' RC bandwidth (30 rad/s): a faster attitude RC unwinds by itself sooner, which
+        # hides what rewarm() is for (the comparison below)
+        ctrl = Controller(lateral_config(att_rc_f_rad_s=None), Slope(math.radians(10)), GEAR)
         plant = SlopePlant(slope_roll_deg=10.0, hover_true=0.5, wind_acc_ne=(0.3, 0.0))
         hover = RateThrustSetpoint(0.0, 0.0, 0.0, 0.5)
         for k in range(400):                     # "PX4" flies: the plant gets a fixed level hover
