@@ -468,7 +468,7 @@ class LateralConfig:
     height_q1: float = 400.0
     rc_f_rad_s: float = 3.0
     rc_order: int = 2
-    att_rc_f_rad_s: float | None = 60.0
+    att_rc_f_rad_s: float | None = 45.0
     obs_pos_std_m: float = 0.01
     obs_vel_std_m_s: float = 0.02
     obs_sample_s: float = 0.01
