@@ -105,6 +105,17 @@ def _truth_euler(sim) -> tuple[float, float, float]:
 
 ByteFilter = Callable[[bytes, float], "bytes | None"]
 
+_PHASE_CODE = {Phase.HOLD: 0, Phase.LANDING: 1, Phase.CUT: 2}
+_NAN3 = (math.nan,) * 3
+
+
+def _timer_due(loop) -> bool:
+    """Whether a (wall-clock) asyncio timer of ``loop`` is due (CPython's ``_scheduled`` heap)."""
+    sched = getattr(loop, "_scheduled", None)
+    if sched is None:
+        return True
+    return bool(sched) and sched[0].when() <= loop.time()
+
 
 class LockstepRun:
     """One companion mission against an in-process :class:`sitl.sim.Simulation`, in lockstep.
@@ -158,22 +169,32 @@ class LockstepRun:
         if res.setpoint is None:
             return
         sim, tr = self.sim, self.trace
-        r, p, _ = _truth_euler(sim)
+        truth = getattr(sim.plant, "truth_pose", None)
+        if truth is not None:   # sitl.plant.Plant: plain floats, no PlantState arrays
+            n, e, d, w, x, y, z = truth()
+            r = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+            p = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+            height = float(sim.plant.surface_height_below(n, e) - d)
+        else:
+            r, p, _ = _truth_euler(sim)
+            height = _truth_height(sim)
+            pos = sim.plant.state.pos_ned_m
+            n, e = float(pos[0]), float(pos[1])
         tr["t"].append(t_ns * 1e-9)
-        tr["phase"].append({Phase.HOLD: 0, Phase.LANDING: 1, Phase.CUT: 2}.get(res.phase, -1))
-        tr["height"].append(_truth_height(sim))
+        tr["phase"].append(_PHASE_CODE.get(res.phase, -1))
+        tr["height"].append(height)
         tr["roll"].append(r)
         tr["pitch"].append(p)
-        y_ref = getattr(res.raw_diag, "y_ref", (math.nan,) * 3)
+        y_ref = getattr(res.raw_diag, "y_ref", _NAN3)
         tr["ref_height"].append(float(y_ref[0]))
         tr["ref_roll"].append(float(y_ref[1]))
         tr["ref_pitch"].append(float(y_ref[2]))
-        pos = sim.plant.state.pos_ned_m
-        tr["north"].append(float(pos[0]))
-        tr["east"].append(float(pos[1]))
+        tr["north"].append(n)
+        tr["east"].append(e)
         tr["thrust"].append(res.setpoint.thrust_norm)
-        tr["height_est"].append(res.estimate.height_m if res.estimate else math.nan)
-        tr["roll_est"].append(res.estimate.roll_rad if res.estimate else math.nan)
+        est = res.estimate
+        tr["height_est"].append(est.height_m if est else math.nan)
+        tr["roll_est"].append(est.roll_rad if est else math.nan)
 
     async def run(self) -> DemoResult:
         sim, clock = self.sim, self.clock
@@ -181,23 +202,48 @@ class LockstepRun:
         task = asyncio.create_task(self.mission.run(takeover=self.opts.start == "hover"), name="mission")
         step_ns = int(round(sim.cfg.physics_dt_s * 1e9))
         max_ns = int(self.opts.max_sim_s * 1e9)
-        await settle()
-        while not task.done():
-            nd = clock.next_deadline_ns()
-            # never run more than SETTLE_NS ahead without letting the companion react to what it
-            # received (a command's ACK, a PARAM_VALUE): mission logic sees replies within 2 ms
-            target = min(nd if nd is not None else self.sim_ns + step_ns,
-                         self.sim_ns + SETTLE_NS, max_ns)
-            while self.sim_ns < target:
-                sim.step()
-                self.sim_ns += step_ns
-                clock.advance_to(self.sim_ns)   # receive stamps on the simulated clock
-                if self.on_step is not None:
-                    self.on_step(self)
+        loop = asyncio.get_running_loop()
+        ready = getattr(loop, "_ready", None)   # CPython's queue of callbacks to run (see settle)
+        # Without hooks the frames the SITL emits during one physics step are collected and fed as
+        # one chunk right after that step: the companion handles them in the same order, with the
+        # same receive stamp (the clock moves after the step) and before anything it could do in
+        # reply reaches the SITL, so nothing changes but the number of feed calls.
+        feed = self.transport.feed
+        down: list[bytes] = []
+        batch = self.downlink_filter is None and self.on_step is None
+        if batch:
+            sim.set_receiver(down.append)
+        try:
             await settle()
-            if self.sim_ns >= max_ns:
-                task.cancel()
-                break
+            while not task.done():
+                nd = clock.next_deadline_ns()
+                # never run more than SETTLE_NS ahead without letting the companion react to what it
+                # received (a command's ACK, a PARAM_VALUE): mission logic sees replies within 2 ms
+                target = min(nd if nd is not None else self.sim_ns + step_ns,
+                             self.sim_ns + SETTLE_NS, max_ns)
+                while self.sim_ns < target:
+                    sim.step()
+                    if down:
+                        feed(down[0] if len(down) == 1 else b"".join(down))
+                        down.clear()
+                    self.sim_ns += step_ns
+                    clock.advance_to(self.sim_ns)   # receive stamps on the simulated clock
+                    if self.on_step is not None:
+                        self.on_step(self)
+                if self.sim_ns >= max_ns:
+                    await settle()
+                    task.cancel()
+                    break
+                # the companion has something to do only if a callback became ready (a deadline
+                # reached, a reply's future resolved): otherwise yielding to the loop changes nothing
+                if ready is None or len(ready) or _timer_due(loop):
+                    await settle()
+        finally:
+            if batch:
+                if down:
+                    feed(b"".join(down))
+                    down.clear()
+                sim.set_receiver(feed)
         try:
             mres = await task
         except asyncio.CancelledError:

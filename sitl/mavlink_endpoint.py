@@ -62,6 +62,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from sitl.commander import FORCE_MAGIC, MavResult
 from sitl.flight_control import q_conj, q_mul
+from sitl.mavwire import FrameDecoder, FrameEncoder, split_frames
 
 __all__ = ["Port", "MavlinkEndpoint", "ORIGIN_LAT_DEG", "ORIGIN_LON_DEG", "ORIGIN_ALT_M",
            "ned_to_geodetic", "ONBOARD_RATES_HZ", "NORMAL_RATES_HZ", "MAX_STREAM_RATE_HZ"]
@@ -80,6 +81,7 @@ MAX_STREAM_RATE_HZ = 1000.0
 _MAG_NED_GAUSS = (0.21, 0.0, 0.43)
 _PARAMS_PER_STEP = 8  # PARAM_VALUEs sent per physics step while answering PARAM_REQUEST_LIST
 MAX_RX_CHUNKS = 8192  # byte chunks queued per port before the oldest are dropped (a flood cannot grow memory)
+_DECODER = FrameDecoder(mavlink)  # fast path for chunks of whole, valid frames (pymavlink's result)
 
 M = mavlink
 ONBOARD_RATES_HZ: dict[int, float] = {
@@ -169,6 +171,7 @@ class Port:
         self._rx = mavlink.MAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
         self._rx.robust_parsing = True
         self._tx = mavlink.MAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
+        self._enc = FrameEncoder(SYSID, COMPID, mavlink)  # = msg.pack(self._tx), faster
         self._receiver: Callable[[bytes], None] | None = None
         self._queue: collections.deque[tuple[float, bytes, Any]] = collections.deque()
         defaults = ONBOARD_RATES_HZ if mode == "onboard" else NORMAL_RATES_HZ
@@ -192,8 +195,12 @@ class Port:
         if len(q) >= MAX_RX_CHUNKS:
             q.popleft()
             self.stats["rx_dropped_overflow"] += 1
-        q.append((self._ep.now_s() + self._ep.latency_s, bytes(data), source))
-        self._ep.pending = True
+        ep = self._ep
+        due = ep.now_s() + ep.latency_s
+        q.append((due, bytes(data), source))
+        if not ep.pending or due < ep.rx_due_s:  # (a lower bound if it is not the head: harmless)
+            ep.rx_due_s = due
+        ep.pending = True
 
     def set_receiver(self, fn: Callable[[bytes], None] | None) -> None:
         self._receiver = fn
@@ -217,7 +224,7 @@ class Port:
         if fn is None:
             return
         tx = self._tx
-        buf = msg.pack(tx)
+        buf = self._enc.frame(msg, tx.seq, tx)
         tx.seq = (tx.seq + 1) & 0xFF
         if self.signing is not None:
             buf = self.signing.sign_frame(buf, msg.crc_extra)
@@ -235,8 +242,10 @@ class Port:
             n -= 1
             _, data, source = q.popleft()
             self.stats["rx_bytes"] += len(data)
+            msgs = self._fast_parse(data)
             try:
-                msgs = self._rx.parse_buffer(data)
+                if msgs is None:
+                    msgs = self._rx.parse_buffer(data)
             except Exception as exc:  # robust_parsing should prevent this; never let it through
                 self.stats["rx_parse_errors"] += 1
                 log.warning("port %s: parser error %s", self.name, exc)
@@ -258,6 +267,26 @@ class Port:
                 if accepted and source is not None and self.on_accepted_source is not None:
                     self.on_accepted_source(source)
 
+    def _fast_parse(self, data: bytes) -> list | None:
+        """The messages of a chunk of whole, valid frames (as ``parse_buffer`` would return them),
+        or None: the parser holds a partial frame, or the chunk has anything else in it."""
+        if self._rx.buf_len():
+            return None
+        spans = split_frames(data)
+        if spans is None:
+            return None
+        out = []
+        dec = _DECODER.decode
+        for start, flen in spans:
+            try:
+                m = dec(bytearray(data[start:start + flen]))
+            except Exception:  # pymavlink reports it (BAD_DATA)
+                return None
+            if m is None:
+                return None
+            out.append(m)
+        return out
+
     def _new_parser(self) -> None:
         self._rx = mavlink.MAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
         self._rx.robust_parsing = True
@@ -278,12 +307,13 @@ class Port:
     def _emit(self, now_us: int) -> None:
         if now_us < self._next_due_us:
             return
-        ep = self._ep
+        builders = self._ep._builders
         nxt = now_us + 10_000_000
         for st in self._active:
             if now_us >= st.due_us:
                 if self._receiver is not None:
-                    msg = ep.build(st.msg_id)
+                    b = builders.get(st.msg_id)
+                    msg = b() if b is not None else None
                     if msg is not None:
                         self.send(msg)
                 st.due_us += st.interval_us
@@ -312,7 +342,8 @@ class MavlinkEndpoint:
         self.ctx = ctx
         self.latency_s = float(latency_s)
         self.ports: dict[str, Port] = {}
-        self.pending = False
+        self.pending = False  #: some port has queued input
+        self.rx_due_s = math.inf  #: earliest delivery time of the queued input (when pending)
         self.stats = collections.Counter()
         self._heartbeat_now = False
         self._signing: tuple | None = None
@@ -393,10 +424,15 @@ class MavlinkEndpoint:
     def deliver(self, t_s: float) -> None:
         """Hand every due incoming byte chunk to its port's parser and dispatch the messages."""
         self.pending = False
+        due = math.inf
         for p in self.ports.values():
             p._deliver(t_s)
-            if p._queue:
+            q = p._queue
+            if q:
                 self.pending = True
+                if q[0][0] < due:  # delivery goes head first: only heads decide when it is due
+                    due = q[0][0]
+        self.rx_due_s = due
 
     def emit(self, now_us: int) -> None:
         """Send what is due now: queued STATUSTEXTs, an extra HEARTBEAT, streams, PARAM_VALUEs."""
@@ -412,7 +448,8 @@ class MavlinkEndpoint:
             for p in self.ports.values():
                 p.send(msg)
         for p in self.ports.values():
-            p._emit(now_us)
+            if now_us >= p._next_due_us:
+                p._emit(now_us)
             if p._param_queue:
                 p._emit_params()
 

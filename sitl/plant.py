@@ -244,6 +244,8 @@ class Plant:
         self._max_sub = cfg.max_substep_s
         self._h_cached = -1.0
         self._alpha = 0.0
+        self._cmd_cached: tuple | None = None  # last motor command (plain floats) and its
+        self._w_cmd: list[float] = [0.0] * 4  # commanded rotor speeds
         # ---- disturbances & sensors ----
         self._dist = Disturbances(cfg.disturbance_config(), rng)
         self._hold = cfg.disturbance_hold_s
@@ -375,6 +377,11 @@ class Plant:
         return PlantState(self.t_s, np.array(x[0:3]), np.array(x[3:6]), np.array(x[6:10]),
                           np.array(x[10:13]), np.array(self._m))
 
+    def truth_pose(self) -> tuple[float, float, float, float, float, float, float]:
+        """``(pN, pE, pD, qw, qx, qy, qz)`` of the true state as floats (= ``state``, without arrays)."""
+        x = self._x
+        return (x[0], x[1], x[2], x[6], x[7], x[8], x[9])
+
     def step(self, dt_s: float, motor_cmd) -> None:
         """Advance the physics by ``dt_s`` seconds with per-rotor commands (4 values in [0, 1]).
 
@@ -394,24 +401,37 @@ class Plant:
             c0, c1, c2, c3 = motor_cmd
         except (TypeError, ValueError) as exc:
             raise ValueError(f"motor_cmd: expected 4 values, got {motor_cmd!r}") from exc
-        wmax, wmin = self._wmax, self._wmin
-        ws = []
-        for c in (c0, c1, c2, c3):
-            c = float(c)
-            if not c > 0.0:  # also NaN
-                c = 0.0
-            elif c > 1.0:
-                c = 1.0
-            wc = wmax * math.sqrt(c)
-            ws.append(wc if wc > wmin else wmin)
-        n = 1 if dt_s <= self._max_sub else math.ceil(dt_s / self._max_sub - 1e-9)
-        h = dt_s / n
+        cmd = (c0, c1, c2, c3)
+        if cmd == self._cmd_cached:  # the rate loop runs slower than the physics: same command
+            w0, w1, w2, w3 = self._w_cmd
+        else:
+            wmax, wmin = self._wmax, self._wmin
+            ws = []
+            for c in cmd:
+                c = float(c)
+                if not c > 0.0:  # also NaN
+                    c = 0.0
+                elif c > 1.0:
+                    c = 1.0
+                wc = wmax * math.sqrt(c)
+                ws.append(wc if wc > wmin else wmin)
+            w0, w1, w2, w3 = self._w_cmd = ws
+            # cache only plain floats without NaN (== is then exact identity of the values)
+            self._cmd_cached = cmd if all(type(c) is float and c == c for c in cmd) else None
+        if dt_s <= self._max_sub:
+            n = 1
+            h = dt_s
+        else:
+            n = math.ceil(dt_s / self._max_sub - 1e-9)
+            h = dt_s / n
         if h != self._h_cached:
             self._h_cached = h
             self._alpha = 1.0 - math.exp(-h / self._tau)
-        w0, w1, w2, w3 = ws
-        for _ in range(n):
+        if n == 1:
             self._substep(h, w0, w1, w2, w3)
+        else:
+            for _ in range(n):
+                self._substep(h, w0, w1, w2, w3)
         if self._latency > 0:
             self._delay.push(self._snapshot())
 
@@ -692,10 +712,18 @@ class Plant:
 
     # ------------------------------------------------------------------ sensors
     def _snapshot(self) -> tuple[float, ...]:
-        return (self.t_s, *self._x[:10], *self._x[10:13], *self._sf)
+        return (self.t_s, *self._x, *self._sf)  # _x is always the 13-float state
 
     def sense(self) -> SensorFrame:
         """What PX4's estimator would publish now (or ``sensor_latency_s`` ago), noise applied."""
+        t, q, w, a, p, v, rng_m = self.sense_values()
+        return SensorFrame(t_s=t, q_wxyz=np.array(q), rates_frd_rad_s=np.array(w),
+                           acc_frd_m_s2=np.array(a), pos_ned_m=np.array(p), vel_ned_m_s=np.array(v),
+                           range_m=rng_m)
+
+    def sense_values(self) -> tuple:
+        """:meth:`sense` as plain floats (same values, same noise draws): ``(t_s, q_wxyz, rates_frd,
+        acc_frd, pos_ned, vel_ned, range_m)`` with 4- / 3-tuples."""
         snap = self._delay.get(self.t_s) if self._latency > 0 else self._snapshot()
         _t, pn, pe, pd, _vn, _ve, _vd, qw, qx, qy, qz = snap[:11]
         r = rotmat_from_quat(qw, qx, qy, qz)
@@ -704,4 +732,4 @@ class Plant:
         oe = pe + r[3] * bx + r[4] * by + r[5] * bz
         od = pd + r[6] * bx + r[7] * by + r[8] * bz
         rng_true = self.world._raycast(on, oe, od, r[2], r[5], r[8])
-        return self._sensors.frame(snap, rng_true)
+        return self._sensors.values(snap, rng_true)

@@ -205,9 +205,28 @@ class RateController:
                 rate[i] = lg[i].reset(raw[i])
                 acc[i] = ld[i].reset(0.0)
         else:
+            # LowPass2p.apply inlined (same operations, same order)
             for i in range(3):
-                rate[i] = lg[i].apply(raw[i])
-                acc[i] = ld[i].apply((raw[i] - prev[i]) * inv_dt)
+                x = raw[i]
+                f = lg[i]
+                if f.active:
+                    d1, d2 = f.d1, f.d2
+                    d0 = x - d1 * f.a1 - d2 * f.a2
+                    rate[i] = d0 * f.b0 + d1 * f.b1 + d2 * f.b2
+                    f.d2 = d1
+                    f.d1 = d0
+                else:
+                    rate[i] = x
+                x = (x - prev[i]) * inv_dt
+                f = ld[i]
+                if f.active:
+                    d1, d2 = f.d1, f.d2
+                    d0 = x - d1 * f.a1 - d2 * f.a2
+                    acc[i] = d0 * f.b0 + d1 * f.b1 + d2 * f.b2
+                    f.d2 = d1
+                    f.d1 = d0
+                else:
+                    acc[i] = x
         self._raw_prev = raw
 
     def update(self, sp_roll: float, sp_pitch: float, sp_yaw: float, armed: bool,
@@ -220,6 +239,9 @@ class RateController:
         if not armed:
             integ[0] = integ[1] = integ[2] = 0.0
         p, ki, kd, ff, lim, dt = self._p, self._i, self._d, self._ff, self._lim, self.dt_s
+        learn = armed and not landed
+        sat_pos, sat_neg = self.sat_pos, self.sat_neg
+        inf = math.inf
         for i in range(3):
             s = sp[i]
             if s != s:  # NaN: hold the measured rate
@@ -227,18 +249,19 @@ class RateController:
                 sp[i] = s
             e = s - rate[i]
             out[i] = p[i] * e + integ[i] - kd[i] * acc[i] + ff[i] * s
-            if armed and not landed:
-                if self.sat_pos[i] and e > 0.0:
+            if learn:
+                if sat_pos[i] and e > 0.0:
                     e = 0.0
-                elif self.sat_neg[i] and e < 0.0:
+                elif sat_neg[i] and e < 0.0:
                     e = 0.0
                 f = e / _I_FACTOR_RATE
                 f = 1.0 - f * f
                 if f < 0.0:
                     f = 0.0
                 v = integ[i] + f * ki[i] * e * dt
-                if v == v and abs(v) != math.inf:
-                    integ[i] = lim[i] if v > lim[i] else (-lim[i] if v < -lim[i] else v)
+                if v == v and v != inf and v != -inf:
+                    li = lim[i]
+                    integ[i] = li if v > li else (-li if v < -li else v)
         self._yaw_out += self._yaw_alpha * (out[2] - self._yaw_out)
         if not armed:
             self._yaw_out = 0.0
@@ -327,17 +350,25 @@ class Allocator:
         if not (thrust == thrust):
             thrust = 0.0
         thrust = 0.0 if thrust < 0.0 else (1.0 if thrust > 1.0 else thrust)
-        m = self.mix
-        sp = [m[i][0] * u_roll + m[i][1] * u_pitch + m[i][3] * thrust for i in range(4)]
-        if min(sp) < 0.0 or max(sp) > 1.0:
+        m0, m1, m2, m3 = self.mix
+        s0 = m0[0] * u_roll + m0[1] * u_pitch + m0[3] * thrust
+        s1 = m1[0] * u_roll + m1[1] * u_pitch + m1[3] * thrust
+        s2 = m2[0] * u_roll + m2[1] * u_pitch + m2[3] * thrust
+        s3 = m3[0] * u_roll + m3[1] * u_pitch + m3[3] * thrust
+        sp = [s0, s1, s2, s3]
+        if min(s0, s1, s2, s3) < 0.0 or max(s0, s1, s2, s3) > 1.0:
             col = self._col
             self._desat(sp, col[3], reduce_only=True)  # thrust: only ever reduced
             self._desat(sp, col[0])
             self._desat(sp, col[1])
         yaw = self._col[2]
-        for i in range(4):
-            sp[i] += yaw[i] * u_yaw
-        if min(sp) < 0.0 or max(sp) > 1.0:
+        s0, s1, s2, s3 = sp
+        s0 += yaw[0] * u_yaw
+        s1 += yaw[1] * u_yaw
+        s2 += yaw[2] * u_yaw
+        s3 += yaw[3] * u_yaw
+        sp = [s0, s1, s2, s3]
+        if min(s0, s1, s2, s3) < 0.0 or max(s0, s1, s2, s3) > 1.0:
             # yaw: reduced first, with a headroom above 1 so that some yaw survives at full thrust
             g = self._gain_margin(yaw, sp)
             for i in range(4):
@@ -346,19 +377,23 @@ class Allocator:
             for i in range(4):
                 sp[i] += g * yaw[i]
             self._desat(sp, self._col[3], reduce_only=True)
-        for i in range(4):
-            v = sp[i]
-            sp[i] = 0.0 if v < 0.0 else (1.0 if v > 1.0 else v)
+        s0, s1, s2, s3 = sp
+        s0 = 0.0 if s0 < 0.0 else (1.0 if s0 > 1.0 else s0)
+        s1 = 0.0 if s1 < 0.0 else (1.0 if s1 > 1.0 else s1)
+        s2 = 0.0 if s2 < 0.0 else (1.0 if s2 > 1.0 else s2)
+        s3 = 0.0 if s3 < 0.0 else (1.0 if s3 > 1.0 else s3)
+        sp = [s0, s1, s2, s3]
         # achieved normalised torque -> saturation flags for the rate integrators
         e = self._eff
+        un_l, sat_pos, sat_neg = self.unallocated, self.sat_pos, self.sat_neg
         want = (u_roll, u_pitch, u_yaw)
         for a in range(3):
             row = e[a]
-            got = row[0] * sp[0] + row[1] * sp[1] + row[2] * sp[2] + row[3] * sp[3]
+            got = row[0] * s0 + row[1] * s1 + row[2] * s2 + row[3] * s3
             un = want[a] - got
-            self.unallocated[a] = un
-            self.sat_pos[a] = un > 1e-5
-            self.sat_neg[a] = un < -1e-5
+            un_l[a] = un
+            sat_pos[a] = un > 1e-5
+            sat_neg[a] = un < -1e-5
         f = self.thr_mdl_fac
         if f > 0.0:
             c = 1.0 - f

@@ -104,6 +104,14 @@ class SensorModel:
 
     def frame(self, truth: tuple[float, ...], range_true_m: float) -> SensorFrame:
         """Sensor frame for a truth snapshot (layout ``TRUTH_LEN``) and the true range (m, inf = no hit)."""
+        t, q, w, a, p, v, rng_m = self.values(truth, range_true_m)
+        return SensorFrame(t_s=t, q_wxyz=np.array(q), rates_frd_rad_s=np.array(w),
+                           acc_frd_m_s2=np.array(a), pos_ned_m=np.array(p), vel_ned_m_s=np.array(v),
+                           range_m=rng_m)
+
+    def values(self, truth: tuple[float, ...], range_true_m: float) -> tuple:
+        """What :meth:`frame` reports, as plain Python floats (no arrays; the SITL's hot path):
+        ``(t_s, q_wxyz, rates_frd, acc_frd, pos_ned, vel_ned, range_m)`` with 3- / 4-tuples."""
         (t, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, wx, wy, wz, sn, se, sd) = truth
         # specific force NED -> FRD: R^T sf
         xx, yy, zz = qx * qx, qy * qy, qz * qz
@@ -133,12 +141,8 @@ class SensorModel:
                 rng_m += nz.range_std_m * z[15]
         if not (self.range_min_m <= rng_m <= self.range_max_m):
             rng_m = math.nan
-        return SensorFrame(
-            t_s=t,
-            q_wxyz=np.array((qw, qx, qy, qz)),
-            rates_frd_rad_s=np.array((wx, wy, wz)),
-            acc_frd_m_s2=np.array((ax, ay, az)),
-            pos_ned_m=np.array((pn, pe, pd)),
-            vel_ned_m_s=np.array((vn, ve, vd)),
-            range_m=float(rng_m),
-        )
+        if nz is None:  # values straight from the snapshot: make sure they are floats
+            f = float
+            return (f(t), (f(qw), f(qx), f(qy), f(qz)), (f(wx), f(wy), f(wz)), (f(ax), f(ay), f(az)),
+                    (f(pn), f(pe), f(pd)), (f(vn), f(ve), f(vd)), f(rng_m))
+        return (t, (qw, qx, qy, qz), (wx, wy, wz), (ax, ay, az), (pn, pe, pd), (vn, ve, vd), float(rng_m))

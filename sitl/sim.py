@@ -118,7 +118,11 @@ class Simulation:
         self._alloc_pver = -1
         self.allocator = self._make_allocator()
         self.motors = [0.0, 0.0, 0.0, 0.0]
-        self.est = VehicleEstimate.from_frame(self.plant.sense())
+        # plain-float sensor path (same values as sense()) when the plant is a sitl.plant.Plant whose
+        # sense() is not overridden
+        self._sense_values = getattr(self.plant, "sense_values", None) \
+            if getattr(type(self.plant), "sense", None) is Plant.sense else None
+        self.est = self._sense()
         self.est_t_us = 0  # sim time (us) at which self.est was sampled
         self.endpoint = MavlinkEndpoint(self, latency_s=cfg.latency_ms / 1000.0)
         self._default_port = self.endpoint.add_port("default", "onboard")
@@ -224,19 +228,26 @@ class Simulation:
     # ------------------------------------------------------------------ stepping
     def step(self) -> None:
         ep = self.endpoint
-        if ep.pending:
+        if ep.pending and ep.rx_due_s <= self.t_s + 1e-9:
             ep.deliver(self.t_s)
         n = self._n
         if n % self._rate_div == 0:
             self._control_tick()
         self.plant.step(self.dt, self.motors)
-        self._n = n + 1
-        self.t_us = self._n * self._dt_us
-        self.t_s = self._n * self.dt
-        ep.emit(self.t_us)
+        n += 1
+        self._n = n
+        self.t_us = t_us = n * self._dt_us
+        self.t_s = n * self.dt
+        ep.emit(t_us)
+
+    def _sense(self) -> VehicleEstimate:
+        sv = self._sense_values
+        if sv is None or "sense" in self.plant.__dict__:   # (an instance-patched sense() wins)
+            return VehicleEstimate.from_frame(self.plant.sense())
+        return VehicleEstimate(*sv())
 
     def _control_tick(self) -> None:
-        est = VehicleEstimate.from_frame(self.plant.sense())
+        est = self._sense()
         self.est = est
         self.est_t_us = self.t_us
         cmd = self.commander
@@ -244,7 +255,8 @@ class Simulation:
         k = self._rate_tick
         self._rate_tick = k + 1
         rc = self.rate_ctrl
-        rc.filter_gyro(est.gyro[0], est.gyro[1], est.gyro[2])
+        g = est.gyro
+        rc.filter_gyro(g[0], g[1], g[2])
         if k % self._k_cmd == 0:
             if self._alloc_pver != self.params.version:
                 self.allocator = self._make_allocator()

@@ -135,21 +135,23 @@ class SlopeWorld:
         return self._raycast(on, oe, od, dn, de, dd)
 
     def _raycast(self, on: float, oe: float, od: float, dn: float, de: float, dd: float) -> float:
+        # in_patch / on_plane inlined (the plant calls this on every sensor sample)
         best = math.inf
         nn, ne, nd = self._n  # type: ignore[attr-defined]
         den = nn * dn + ne * de + nd * dd
+        n0, e0 = self.landing_point_ne_m
+        hn_, he_ = self._half  # type: ignore[attr-defined]
         if den < 0.0:  # ray goes into the plane's upper side
-            n0, e0 = self.landing_point_ne_m
             t = -(nn * (on - n0) + ne * (oe - e0) + nd * (od - self.patch_down_offset_m)) / den
             if t >= 0.0:
                 hn, he = on + t * dn, oe + t * de
-                if self.in_patch(hn, he) and od + t * dd < 0.0:
+                if abs(hn - n0) <= hn_ and abs(he - e0) <= he_ and od + t * dd < 0.0:
                     best = t
         if dd > 0.0:  # ground
             t = -od / dd
             if 0.0 <= t < best:
                 hn, he = on + t * dn, oe + t * de
-                if not self.on_plane(hn, he):
+                if not (abs(hn - n0) <= hn_ and abs(he - e0) <= he_ and self.plane_down(hn, he) < 0.0):
                     best = t
         return best
 

@@ -50,6 +50,92 @@ MAV_PARAM_TYPE_REAL32 = 9
 _PARAM_FORMATS = {1: "<B", 2: "<b", 3: "<H", 4: "<h", 5: "<I", 6: "<i", 9: "<f"}
 
 _SET_ATTITUDE_TARGET = struct.Struct("<I4fffffBBB")  # wire order of SET_ATTITUDE_TARGET (#82)
+_HDR_V2 = struct.Struct("<BBBBBBBHB")
+_CRC16 = struct.Struct("<H")
+
+
+def _crc_function(dialect: ModuleType):
+    """``crc(data, initial)``: MAVLink's CRC-16/MCRF4XX continuing from ``initial`` (fastcrc when the
+    dialect has it, else the dialect's pure-Python ``x25crc``)."""
+    fast = getattr(dialect, "mcrf4xx", None)
+    if fast is not None:
+        return fast
+    x25 = dialect.x25crc
+
+    def slow(data, initial: int) -> int:
+        c = x25()
+        c.crc = initial
+        c.accumulate(bytes(data))
+        return c.crc
+    return slow
+
+
+class _FrameDecoder:
+    """What ``dialect.MAVLink(...).decode(frame)`` returns for one complete frame of a known message
+    (our parser never holds a signing key), without its per-call overhead: same message class,
+    fields, ``_header``, ``_msgbuf``, ``_payload``, ``_crc``, ``_signed``. Raises ``ValueError`` where
+    pymavlink raises ``MAVError`` (length or CRC mismatch)."""
+
+    def __init__(self, dialect: ModuleType) -> None:
+        self._map = dialect.mavlink_map
+        self._header = dialect.MAVLink_header
+        self._crc = _crc_function(dialect)
+        self._ignore_crc = bool(getattr(dialect, "MAVLINK_IGNORE_CRC", 0))
+        self._specs: dict[int, tuple] = {}
+
+    def _spec(self, msg_id: int) -> tuple:
+        cls = self._map[msg_id]
+        len_map = list(cls.lengths)
+        if sum(len_map) == len(len_map):
+            plan = None      # no arrays: fields = unpacked values in ``orders``
+        else:
+            plan = tuple((sum(len_map[:o]), len_map[o]) for o in cls.orders)
+        spec = (cls, cls.unpacker, cls.unpacker.size, bytes((cls.crc_extra,)), tuple(cls.orders), plan,
+                any(t == "char" for t in cls.fieldtypes))
+        self._specs[msg_id] = spec
+        return spec
+
+    def decode(self, msgbuf: bytearray, msg_id: int):
+        if msgbuf[0] == STX_V1:
+            hlen = 6
+            mlen, seq, src_sys, src_comp = msgbuf[1], msgbuf[2], msgbuf[3], msgbuf[4]
+            incompat = compat = 0
+        else:
+            hlen = 10
+            mlen, incompat, compat, seq, src_sys, src_comp = (msgbuf[1], msgbuf[2], msgbuf[3],
+                                                               msgbuf[4], msgbuf[5], msgbuf[6])
+        spec = self._specs.get(msg_id)
+        if spec is None:
+            spec = self._spec(msg_id)
+        cls, unpacker, csize, extra, orders, plan, has_str = spec
+        end = len(msgbuf) - 2 - (_SIGNATURE_LEN if incompat & _IFLAG_SIGNED else 0)
+        if mlen != end - hlen:
+            raise ValueError("invalid MAVLink message length")
+        crc = msgbuf[end] | (msgbuf[end + 1] << 8)
+        if crc != self._crc(extra, self._crc(msgbuf[1:end], 0xFFFF)) and not self._ignore_crc:
+            raise ValueError("invalid MAVLink CRC")
+        if mlen >= csize:
+            t = unpacker.unpack_from(msgbuf, hlen)
+        else:
+            t = unpacker.unpack(bytes(msgbuf[hlen:end]) + bytes(csize - mlen))
+        if plan is None:
+            fields = [t[o] for o in orders]
+        else:
+            fields = []
+            for tip, n in plan:
+                f = t[tip]
+                fields.append(f if n == 1 or isinstance(f, bytes) else list(t[tip:tip + n]))
+        if has_str:
+            for i, f in enumerate(fields):
+                if isinstance(f, bytes):
+                    fields[i] = f.rstrip(b"\x00")
+        m = cls(*fields)
+        m._signed = False
+        m._msgbuf = msgbuf
+        m._payload = msgbuf[6:end]
+        m._crc = crc
+        m._header = self._header(msg_id, incompat, compat, mlen, seq, src_sys, src_comp)
+        return m
 
 
 @dataclass(slots=True)
@@ -91,6 +177,8 @@ class MavlinkCodec:
         self.stats = CodecStats()
         self._map: dict[int, Any] = dialect.mavlink_map
         self._x25crc = dialect.x25crc
+        self._crc = _crc_function(dialect)
+        self._decoder = _FrameDecoder(dialect)
         self._buf = bytearray()
         self.signing = signing     # SigningState or None; never given to pymavlink (see signing.py)
 
@@ -174,7 +262,7 @@ class MavlinkCodec:
                     pos += 1
                 continue
             try:
-                msg = self.mav.decode(bytearray(buf[pos:pos + flen]))
+                msg = self._decoder.decode(buf[pos:pos + flen], msg_id)  # = self.mav.decode(...)
             except Exception:  # MAVError (CRC, length, signature) or a struct error: count, resync
                 st.bad_frames += 1
                 st.garbage_bytes += 1
@@ -244,12 +332,9 @@ class MavlinkCodec:
             plen -= 1
         mav = self.mav
         sg = self.signing
-        hdr = struct.pack("<BBBBBBBHB", STX_V2, plen, _IFLAG_SIGNED if sg is not None else 0, 0,
-                          mav.seq, mav.srcSystem, mav.srcComponent, msg_id & 0xFFFF, msg_id >> 16)
-        body = hdr + bytes(payload[:plen])
-        crc = self._x25crc(body[1:])
-        crc.accumulate(bytes((cls.crc_extra,)))
-        frame = body + struct.pack("<H", crc.crc)
+        body = _HDR_V2.pack(STX_V2, plen, _IFLAG_SIGNED if sg is not None else 0, 0, mav.seq,
+                            mav.srcSystem, mav.srcComponent, msg_id & 0xFFFF, msg_id >> 16) + bytes(payload[:plen])
+        frame = body + _CRC16.pack(self._crc(bytes((cls.crc_extra,)), self._crc(body[1:], 0xFFFF)))
         if sg is not None:
             frame = sg.append_signature(frame)
         self._sent(len(frame))
