@@ -87,6 +87,12 @@ _STATUSTEXT_LEVELS = {0: logging.CRITICAL, 1: logging.CRITICAL, 2: logging.CRITI
                       4: logging.WARNING, 5: logging.INFO, 6: logging.INFO, 7: logging.DEBUG}
 
 
+#: Bound of the MAVSDK-thread -> event-loop hand-over queue (received messages / plugin updates).
+#: About 4 s of the default streams (~500 messages/s); when the loop falls that far behind the
+#: oldest entries (stale telemetry) are dropped and counted (``stats["inbox_dropped"]``).
+#: Setpoints never pass through it (``send_rates`` calls MAVSDK synchronously).
+INBOX_MAX = 2048
+
 #: loops whose default executor we already enlarged (once per loop, not once per link)
 _EXECUTOR_SET: "weakref.WeakSet[asyncio.AbstractEventLoop]" = weakref.WeakSet()
 
@@ -131,13 +137,18 @@ class MavsdkLink:
     executor_workers : int or None
         ``start()`` installs ``ThreadPoolExecutor(executor_workers)`` as the loop's default
         executor (None: leave the loop's executor alone).
+    inbox_max : int
+        Bound of the queue from MAVSDK's threads to the event loop (:data:`INBOX_MAX`); when
+        full the oldest entry is dropped and counted in ``stats["inbox_dropped"]``.
     """
 
     def __init__(self, url: str, sysid: int = 1, compid: int = 191, *, clock: Clock | None = None,
                  stream_rates: Mapping[int, float] | None = None, telemetry: str = "direct",
                  component_type: Any = None, executor_workers: int | None = 32,
-                 route_mavsdk_log: bool = True) -> None:
+                 route_mavsdk_log: bool = True, inbox_max: int = INBOX_MAX) -> None:
         ep = parse_url(url)
+        if int(inbox_max) < 1:
+            raise ValueError(f"inbox_max must be >= 1, got {inbox_max}")
         if ep.scheme == "memory":
             raise LinkError("the MAVSDK backend needs a udp/tcp/serial URL, not memory:// "
                             "(use the pymavlink backend for lockstep)")
@@ -169,7 +180,9 @@ class MavsdkLink:
         self._pending: set[asyncio.Future] = set()
         self._acks: dict[int, tuple[int, int]] = {}       # command -> (MAV_RESULT, seq), MAVSDK thread
         self._ack_seq = 0
+        self._inbox_max = int(inbox_max)
         self._inbox: deque[tuple[Any, ...]] = deque()
+        self._inbox_dropped = 0               # written under _inbox_lock (MAVSDK threads)
         self._inbox_lock = threading.Lock()
         self._drain_scheduled = False
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -296,7 +309,14 @@ class MavsdkLink:
     def _post(self, item: tuple[Any, ...]) -> None:
         """Called on a MAVSDK thread: queue ``item`` for :meth:`_drain` on the loop (one wake-up per batch)."""
         with self._inbox_lock:
-            self._inbox.append(item)
+            inbox = self._inbox
+            if len(inbox) >= self._inbox_max:   # the loop is behind: shed the oldest telemetry
+                inbox.popleft()
+                self._inbox_dropped += 1
+                if self._inbox_dropped == 1 or self._inbox_dropped % 10_000 == 0:
+                    log.warning("MAVSDK inbox full (%d): the event loop is behind, dropping the oldest "
+                                "telemetry (%d dropped so far)", self._inbox_max, self._inbox_dropped)
+            inbox.append(item)
             if self._drain_scheduled:
                 return
             self._drain_scheduled = True
@@ -365,6 +385,8 @@ class MavsdkLink:
     def stats(self) -> dict[str, int]:
         out = dict(self.counters)
         out["rx_frames"] += self._rx_skipped
+        out["inbox_dropped"] = self._inbox_dropped
+        out["inbox_depth"] = len(self._inbox)
         return out
 
     def _emit(self, sample: Sample, t_ns: int) -> None:

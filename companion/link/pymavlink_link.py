@@ -30,7 +30,7 @@ from companion.link.base import (PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_AUTO_TAKEOF
                                  PX4_MAIN_OFFBOARD, MessageListener, Sample, SampleListener)
 from companion.link.codec import (MavlinkCodec, encode_param_set, param_bytes_to_value,
                                   param_id_str, param_value_raw, param_value_to_bytes)
-from companion.link.transport import Transport, make_transport
+from companion.link.transport import Transport, UdpTransport, make_transport
 from companion.types import RateThrustSetpoint, VehicleStatus
 
 log = logging.getLogger(__name__)
@@ -121,13 +121,20 @@ class PymavlinkLink:
         MAVLink 2 signing (:mod:`companion.link.signing`): sign every frame we send; with
         ``signing.require`` drop unsigned, wrongly signed and replayed input before it is decoded
         into samples, statuses or ACKs.
+    lock_peer : bool
+        With ``signing`` on a ``udpin`` transport: pin the peer to the address of the first
+        datagram holding a validly signed frame (signature and timestamp checked, not one of our
+        own sysid/compid); datagrams from other addresses are then dropped unread and counted
+        (``stats["rx_foreign_dropped"]``). With ``signing.require`` nothing is sent before that
+        (an unsigned sender never becomes the peer); without it the peer is learned from the
+        first datagram as usual and replaced by the first validly signed sender.
     """
 
     def __init__(self, url_or_transport: str | Transport, sysid: int = 1, compid: int = 191, *,
                  clock: Clock | None = None, stream_rates: Mapping[int, float] | None = None,
                  heartbeat_period_s: float = 1.0, autopilot_compid: int = 1,
                  in_progress_timeout_s: float = 10.0, heartbeat_timeout_s: float = 3.0,
-                 dialect: ModuleType = mavlink, signing: Any = None) -> None:
+                 dialect: ModuleType = mavlink, signing: Any = None, lock_peer: bool = True) -> None:
         if isinstance(url_or_transport, Transport):
             self.transport = url_or_transport
         else:
@@ -140,6 +147,9 @@ class PymavlinkLink:
         self.in_progress_timeout_s = in_progress_timeout_s
         self.heartbeat_timeout_s = heartbeat_timeout_s
         self.counters = LinkCounters()
+        self.lock_peer = bool(lock_peer)
+        self._lock_pending = False       # udpin + signing: waiting for the first validly signed datagram
+        self._lock_seen = False          # this datagram held a validly signed frame of another component
         self.target_system: int | None = None
         self.target_component: int | None = None
         self.autopilot_type: int | None = None
@@ -195,6 +205,7 @@ class PymavlinkLink:
         loop = asyncio.get_running_loop()
         self._discovered = loop.create_future()
         try:
+            self._setup_peer_lock()
             self.transport.set_receiver(self._on_bytes)
             await self.transport.open()
             self._spawn(self._heartbeat_loop(), "heartbeat")
@@ -251,6 +262,26 @@ class PymavlinkLink:
     def signing(self) -> Any:
         return self.codec.signing
 
+    @property
+    def peer_locked(self) -> bool:
+        """The transport's peer is pinned to an authenticated (validly signing) address."""
+        return getattr(self.transport, "locked_peer", None) is not None
+
+    def _setup_peer_lock(self) -> None:
+        sg, tr = self.codec.signing, self.transport
+        if not (self.lock_peer and sg is not None and isinstance(tr, UdpTransport)
+                and tr.endpoint.scheme == "udpin" and tr.locked_peer is None):
+            return
+        self._lock_pending = True
+        tr.learn_peer = not sg.require
+        sg.on_valid = self._on_signed_valid
+
+    def _on_signed_valid(self, sysid: int, compid: int) -> None:
+        # a reflected copy of our own signed frames is a valid frame too, but proves nothing
+        # about its sender: only other components' frames authenticate an address
+        if sysid != self.codec.sysid or compid != self.codec.compid:
+            self._lock_seen = True
+
     def _spawn(self, coro: Any, name: str) -> asyncio.Task:
         task = asyncio.get_running_loop().create_task(coro, name=f"{type(self).__name__}.{name}")
         self._tasks.add(task)
@@ -287,6 +318,7 @@ class PymavlinkLink:
                 "truncated_frames": k.truncated_frames, "garbage_bytes": k.garbage_bytes,
                 "tx_frames": k.tx_frames, "tx_dropped": t.tx_dropped, "rx_bytes": k.rx_bytes,
                 "tx_bytes": k.tx_bytes, "transport_errors": t.errors,
+                "rx_foreign_dropped": t.rx_foreign_dropped, "peer_locked": int(self.peer_locked),
                 "own_echo_frames": c.own_echo_frames, "commands_sent": c.commands_sent,
                 "command_retries": c.command_retries, "command_timeouts": c.command_timeouts,
                 "command_rejections": c.command_rejections, "param_retries": c.param_retries,
@@ -679,10 +711,27 @@ class PymavlinkLink:
     # ------------------------------------------------------------------ receiving
     def _on_bytes(self, data: bytes) -> None:
         t_ns = self.clock.now_ns()
-        msgs = self.codec.decode(data, end_of_packet=self.transport.datagram)
+        if self._lock_pending:
+            self._lock_seen = False
+            msgs = self.codec.decode(data, end_of_packet=self.transport.datagram)
+            if self._lock_seen:
+                self._lock_to_sender()
+        else:
+            msgs = self.codec.decode(data, end_of_packet=self.transport.datagram)
         self.counters.bad_frames = self.codec.stats.bad_frames
         for m in msgs:
             self._handle(m, t_ns)
+
+    def _lock_to_sender(self) -> None:
+        tr = self.transport
+        addr = getattr(tr, "last_rx_addr", None)
+        if addr is None or not isinstance(tr, UdpTransport):
+            return
+        tr.lock_peer(addr)
+        self._lock_pending = False
+        sg = self.codec.signing
+        if sg is not None and sg.on_valid == self._on_signed_valid:
+            sg.on_valid = None
 
     def _handle(self, m: Any, t_ns: int) -> None:
         self.counters.rx_frames += 1

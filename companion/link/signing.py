@@ -269,6 +269,9 @@ class SigningState:
         self.streams: OrderedDict[tuple[int, int, int], int] = OrderedDict()
         self.stats = SigningStats()
         self.last_reject: tuple[Verdict, int, int, int] | None = None   # verdict, sysid, compid, msgid
+        #: ``fn(sysid, compid)`` after every frame whose signature and timestamp were valid
+        #: (Verdict.OK); the link uses it to lock a ``udpin`` peer to an authenticated sender.
+        self.on_valid: Callable[[int, int], None] | None = None
 
     def __repr__(self) -> str:
         return (f"SigningState({self.key!r}, link_id={self.link_id}, require={self.require}, "
@@ -341,6 +344,9 @@ class SigningState:
         st = self.stats
         if v is Verdict.OK:
             st.rx_signed_ok += 1
+            cb = self.on_valid
+            if cb is not None:
+                cb(frame[5], frame[6])
             return True
         if not self.require or msg_id in self.allow_unsigned:
             st.rx_accepted_unsigned += 1

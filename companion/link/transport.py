@@ -144,6 +144,7 @@ class TransportStats:
     tx_packets: int = 0     # write() calls that were accepted
     tx_dropped: int = 0     # write() calls dropped (no peer, closed, buffer full)
     errors: int = 0         # socket / device errors reported by the OS
+    rx_foreign_dropped: int = 0  # UDP datagrams dropped unread: not from the locked peer
 
 
 class Transport:
@@ -265,7 +266,15 @@ class _UdpProtocol(asyncio.DatagramProtocol):
 
 
 class UdpTransport(Transport):
-    """``udpin`` (bind, learn the peer from the first datagram) or ``udpout`` (send to host:port)."""
+    """``udpin`` (bind, learn the peer from the first datagram) or ``udpout`` (send to host:port).
+
+    Peer locking (used by the link with MAVLink signing on ``udpin``): :meth:`lock_peer` pins the
+    peer to one address; from then on datagrams from any other address are dropped before they
+    are read (counted in ``stats.rx_foreign_dropped``) and replies always go to the locked peer.
+    With ``learn_peer = False`` the first datagram does not make its sender the peer: nothing is
+    sent until :meth:`lock_peer` (writes are dropped and counted as "no peer yet").
+    ``last_rx_addr`` is the sender of the datagram being delivered (valid inside the receiver).
+    """
 
     datagram = True
 
@@ -278,7 +287,25 @@ class UdpTransport(Transport):
         self.peer: Any = None            # address we send to
         self.local_address: Any = None
         self.rcvbuf_bytes = 0            # what the kernel granted (Linux reports double)
+        self.learn_peer = True           # udpin: the first datagram's sender becomes the peer
+        self.locked_peer: Any = None     # set by lock_peer(): only this address is read
+        self.last_rx_addr: Any = None    # sender of the datagram being delivered
         self._foreign_logged = False
+
+    def lock_peer(self, addr: Any) -> None:
+        """Pin the peer to ``addr``: later datagrams from other addresses are dropped and counted."""
+        if addr is None:
+            raise LinkError("lock_peer(None)")
+        if self.locked_peer is not None:
+            if addr != self.locked_peer:
+                raise LinkError(f"{self.endpoint.url}: peer already locked to {self.locked_peer}")
+            return
+        self.locked_peer = addr
+        if self.peer != addr:
+            if self.peer is not None:
+                log.warning("%s: peer %s replaced by %s (locked)", self.endpoint.url, self.peer, addr)
+            self.peer = addr
+        log.info("%s: peer locked to %s; datagrams from other addresses are dropped", self.endpoint.url, addr)
 
     async def open(self) -> None:
         if self._open:
@@ -313,14 +340,27 @@ class UdpTransport(Transport):
         log.info("%s: UDP open on %s (SO_RCVBUF %d)", ep.url, self.local_address, self.rcvbuf_bytes)
 
     def _on_datagram(self, data: bytes, addr: Any) -> None:
+        locked = self.locked_peer
+        if locked is not None and addr != locked:
+            st = self.stats
+            st.rx_foreign_dropped += 1
+            if st.rx_foreign_dropped == 1 or st.rx_foreign_dropped % 1000 == 0:
+                log.warning("%s: dropped a datagram from %s: the peer is locked to %s (%d dropped so far)",
+                            self.endpoint.url, addr, locked, st.rx_foreign_dropped)
+            return
         if self.peer is None:
-            self.peer = addr
-            log.info("%s: peer is %s", self.endpoint.url, addr)
+            if self.learn_peer:
+                self.peer = addr
+                log.info("%s: peer is %s", self.endpoint.url, addr)
         elif addr != self.peer and self.endpoint.scheme == "udpin" and not self._foreign_logged:
             self._foreign_logged = True
             log.warning("%s: datagram from %s, but the peer is %s (still delivered, replies go to the peer)",
                         self.endpoint.url, addr, self.peer)
-        self._deliver(data)
+        self.last_rx_addr = addr
+        try:
+            self._deliver(data)
+        finally:
+            self.last_rx_addr = None
 
     def write(self, data: bytes) -> None:
         tr = self._transport
@@ -328,7 +368,8 @@ class UdpTransport(Transport):
             self._drop("closed")
             return
         if self.peer is None:
-            self._drop("no peer yet: nothing received on udpin", logging.DEBUG)
+            self._drop("no peer yet: nothing (with signing: nothing validly signed) received on udpin",
+                       logging.DEBUG)
             return
         if tr.get_write_buffer_size() > _WRITE_BUFFER_LIMIT:
             self._drop("socket send buffer full")

@@ -25,6 +25,19 @@ def _quiet(caplog):
     caplog.set_level(logging.CRITICAL)   # the parsers log what they drop; we only want the verdict
 
 
+@pytest.fixture(scope="module")
+def warm_core():
+    """Build the cached hover core once, outside hypothesis' per-example deadline (it runs a
+    short SITL hover; on a loaded machine that alone took > 2 s and failed the first example)."""
+    ft._warm_core()
+
+
+@pytest.fixture(scope="module")
+def sample_log():
+    """The cached sample MCAP log (a short lockstep run), built outside the deadline."""
+    ft._sample_log()
+
+
 @CI
 @given(blobs)
 @example(b"\xfd\xff\x01" + b"\x00" * 300)
@@ -38,7 +51,7 @@ def test_codec_never_raises_and_keeps_at_most_one_partial_frame(data):
 @given(blobs)
 @example(b"\x00" * 200)
 @example(b"\x02" + b"\x00" * 50 + b"\x02" + b"\xff" * 50)
-def test_link_input_never_puts_a_bad_number_into_a_setpoint(data):
+def test_link_input_never_puts_a_bad_number_into_a_setpoint(warm_core, data):
     ft.target_link(data)
 
 
@@ -72,7 +85,7 @@ def test_config_loader_raises_only_config_error(data):
 @given(blobs)
 @example(b"\x01\x00\x10")
 @example(b"\x03\x00\x01" + b"\x89MCAP0\r\n" * 8)
-def test_mcap_reader_raises_only_replay_error(data):
+def test_mcap_reader_raises_only_replay_error(sample_log, data):
     ft.target_mcap(data)
 
 
