@@ -6,6 +6,10 @@
   ``SLOPE_BENCH_RT_S`` seconds (default 60) of OFFBOARD hover followed by the landing:
   ``loop_jitter_p99_ms`` (tick start - deadline), ``loop_missed_ticks``, ``tick_p99_us``
   (estimate + control + encode + send), and the same with the MAVSDK backend (``mavsdk_`` prefix).
+  These run the loop as deployed: ``loop.realtime_priority`` = ``SLOPE_BENCH_RT_PRIO`` (default 50,
+  SCHED_FIFO; needs root or CAP_SYS_NICE, else a warning and normal priority — the figure
+  ``loop_realtime_priority`` says which was in force). ``normal_prio_*``: the pymavlink figures at
+  normal priority, for comparison (what a loaded companion computer does to an unprivileged loop).
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ def _demo_rtf() -> float:
     return statistics.median(vals)
 
 
-async def _realtime(backend: str, port: int, hover_s: float) -> dict[str, float]:
+async def _realtime(backend: str, port: int, hover_s: float, prio: int) -> dict[str, float]:
     from companion.clock import MonotonicClock
     from companion.config import load_config
     from companion.demo import stream_rates
@@ -42,11 +46,20 @@ async def _realtime(backend: str, port: int, hover_s: float) -> dict[str, float]
     from companion.mission import Mission
 
     cfg = load_config(None, {"mission.settle_s": hover_s, "link.url": f"udpin://0.0.0.0:{port}",
-                             "link.backend": backend})
+                             "link.backend": backend, "loop.realtime_priority": prio})
     clock = MonotonicClock()
     kw = {"stream_rates": stream_rates(cfg)}
     link = open_link(cfg.link.url, backend=backend, clock=clock, **kw)
     mission = Mission(cfg, link, clock)
+    in_force = {"prio": 0}
+    orig_tick = mission._tick
+
+    def tick(t_ns: int) -> bool:      # which policy the loop really ran at (it falls back with a warning)
+        if not in_force["prio"]:
+            in_force["prio"] = os.sched_getparam(0).sched_priority if os.sched_getscheduler(0) == os.SCHED_FIFO else -1
+        return orig_tick(t_ns)
+
+    mission._tick = tick
     try:
         res = await mission.run(takeover=True)
     finally:
@@ -56,10 +69,10 @@ async def _realtime(backend: str, port: int, hover_s: float) -> dict[str, float]
     return {"ok": float(res.ok), "jitter_p99_ms": float(np.percentile(late, 99) / 1e6),
             "missed": float(res.loop.missed), "tick_p99_us": float(np.percentile(dur, 99) / 1e3),
             "tick_median_us": float(np.median(dur) / 1e3), "ticks": float(res.loop.ticks),
-            "reason": res.reason}
+            "prio": float(max(in_force["prio"], 0)), "reason": res.reason}
 
 
-def _with_sitl(backend: str, instance: int, hover_s: float) -> dict[str, float]:
+def _with_sitl(backend: str, instance: int, hover_s: float, prio: int = 0) -> dict[str, float]:
     sitl = subprocess.Popen(
         [sys.executable, "-m", "sitl", "--start", "hover", "--height", "1", "--slope-roll-deg", "10",
          "--instance", str(instance), "--no-gcs", "--duration", str(hover_s + 40),
@@ -67,7 +80,7 @@ def _with_sitl(backend: str, instance: int, hover_s: float) -> dict[str, float]:
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         time.sleep(1.0)
-        return asyncio.run(_realtime(backend, 14540 + instance, hover_s))
+        return asyncio.run(_realtime(backend, 14540 + instance, hover_s, prio))
     finally:
         sitl.terminate()
         sitl.wait(timeout=10)
@@ -75,9 +88,11 @@ def _with_sitl(backend: str, instance: int, hover_s: float) -> dict[str, float]:
 
 def run() -> dict[str, float]:
     hover_s = float(os.environ.get("SLOPE_BENCH_RT_S", "60"))
+    prio = int(os.environ.get("SLOPE_BENCH_RT_PRIO", "50"))
     out: dict[str, float] = {"demo_rtf": _demo_rtf()}
-    for prefix, backend, inst in (("", "pymavlink", 7), ("mavsdk_", "mavsdk", 8)):
-        r = _with_sitl(backend, inst, hover_s)
+    for prefix, backend, inst, p in (("", "pymavlink", 7, prio), ("mavsdk_", "mavsdk", 8, prio),
+                                     ("normal_prio_", "pymavlink", 9, 0)):
+        r = _with_sitl(backend, inst, hover_s, p)
         if not r["ok"]:
             print(f"{backend}: mission did not land: {r['reason']}", file=sys.stderr)
         out[f"{prefix}loop_jitter_p99_ms"] = r["jitter_p99_ms"]
@@ -86,4 +101,6 @@ def run() -> dict[str, float]:
         out[f"{prefix}tick_median_us"] = r["tick_median_us"]
         out[f"{prefix}loop_ticks"] = r["ticks"]
         out[f"{prefix}landed"] = r["ok"]
+        if prefix == "":
+            out["loop_realtime_priority"] = r["prio"]
     return out

@@ -12,9 +12,14 @@ import argparse
 import importlib
 import json
 import math
+import os
 import pathlib
 import sys
 import time
+
+# as `companion` does (cli.main): one BLAS thread, else OpenBLAS helper threads spin on small
+# matrices and fight the loop for the two cores
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))

@@ -40,6 +40,9 @@ class LinkConfig:
     imu_hz: float = 50.0
     connect_timeout_s: float = 20.0
     heartbeat_timeout_s: float = 3.0           # no autopilot HEARTBEAT for this long = link lost
+    require_signing: bool = True               # with --signing-key: drop unsigned/wrongly signed/replayed input
+                                               # (PX4's unsigned whitelist excepted); False: accept, still sign
+    lock_peer: bool = True                     # udpin + signing: talk only to the first validly signed sender
 
     def __post_init__(self) -> None:
         if self.backend not in ("pymavlink", "mavsdk"):

@@ -237,8 +237,11 @@ class Mission:
         self.rec.metadata("config_json", {"config": json.dumps(to_dict(self.cfg)),
                                           "rc_enabled": json.dumps(self.core.controller_rc_enabled)})
         self.link.add_sample_listener(self._on_sample)
-        self.link.add_message_listener(self.rec.log_mavlink)
-        self.link.add_message_listener(self._on_message)
+        # a message listener costs every frame a to_dict() and a copy: only who needs them
+        if self._recording:
+            self.link.add_message_listener(self.rec.log_mavlink)
+        if not takeover:
+            self.link.add_message_listener(self._on_message)   # GLOBAL_POSITION_INT for DO_REPOSITION
         result = MissionResult(Outcome.ABORTED, loop=self.stats)
         if self.cfg.mission.plan_worker == "process" and getattr(self.clock, "realtime", False):
             self._planner = PlanWorker(self.cfg, rc_enabled=self.core.controller_rc_enabled)
@@ -278,6 +281,10 @@ class Mission:
         if self.preflight_hook is not None:
             self._set_state("preflight_params")
             await self.preflight_hook(self)
+        if getattr(self.clock, "realtime", False):
+            # before the estimate is awaited: the one full collection here must not look like a
+            # telemetry gap to the first tick
+            self._restore_runtime = prepare_runtime(cfg.loop.realtime_priority, cfg.loop.gc_freeze)
         self._set_state("waiting_for_estimate")
         await self._wait_for(lambda: self.core.estimator.ready() and self.link.status is not None,
                              10.0, "attitude, position and rangefinder telemetry")
@@ -287,8 +294,6 @@ class Mission:
         lp = cfg.mission.landing_point_ne_m
         self._command("hold", **({"landing_point_ne": list(lp)} if lp is not None else {}))
         self._set_state("prestream")
-        if getattr(self.clock, "realtime", False):
-            self._restore_runtime = prepare_runtime(cfg.loop.realtime_priority, cfg.loop.gc_freeze)
         self._loop_task = asyncio.create_task(
             run_fixed_rate(self.clock, cfg.loop.period_ns, self._tick, stats=self.stats,
                            on_timing=self._on_timing), name="control-loop")

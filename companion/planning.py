@@ -175,6 +175,10 @@ class PlanWorker:
 
 
 def main() -> int:
+    import signal
+    # Ctrl-C goes to the whole process group: the parent decides; the child ends when its stdin
+    # closes (the parent exited, however it exited)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     out = sys.stdout.buffer
     sys.stdout = sys.stderr     # nothing but frames on the pipe
     return serve(sys.stdin.buffer, out)
