@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import enum
+from array import array
 import gc
 import logging
 import os
@@ -26,14 +27,55 @@ class ExitReason(enum.Enum):
     TICK_ERROR = "the tick raised an exception"
 
 
+class IntRing:
+    """The newest ``capacity`` integers, preallocated (``array('q')``): memory is flat from the
+    first tick (a deque of Python ints grows ~36 B per entry until it is full: 4 MB in 4 min).
+    Iterates oldest first; ``np.asarray(ring)`` gives the same order."""
+
+    __slots__ = ("_buf", "_n", "_i", "capacity")
+
+    def __init__(self, capacity: int = 60_000) -> None:
+        if capacity <= 0:
+            raise ValueError(f"capacity must be > 0, got {capacity}")
+        self.capacity = capacity
+        self._buf = array("q", bytes(8 * capacity))
+        self._n = 0
+        self._i = 0
+
+    def append(self, v: int) -> None:
+        self._buf[self._i] = v
+        self._i = self._i + 1 if self._i + 1 < self.capacity else 0
+        if self._n < self.capacity:
+            self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def _ordered(self) -> array:
+        if self._n < self.capacity:
+            return self._buf[:self._n]
+        return self._buf[self._i:] + self._buf[:self._i]
+
+    def __iter__(self):
+        return iter(self._ordered())
+
+    def __getitem__(self, k):
+        return self._ordered()[k].tolist() if isinstance(k, slice) else self._ordered()[k]
+
+    def __array__(self, dtype=None, copy=None):
+        import numpy as np
+        a = np.frombuffer(self._ordered(), dtype=np.int64)
+        return a.astype(dtype) if dtype is not None else a.copy()
+
+
 @dataclass(slots=True)
 class LoopStats:
     ticks: int = 0
     missed: int = 0
     late_start_max_ns: int = 0
-    # the newest ticks' timing (a ring: memory stays flat however long the flight)
-    lateness_ns: deque = field(default_factory=lambda: deque(maxlen=60_000))  # start - deadline
-    duration_ns: deque = field(default_factory=lambda: deque(maxlen=60_000))  # end - start
+    # the newest ticks' timing (a preallocated ring: memory stays flat however long the flight)
+    lateness_ns: IntRing = field(default_factory=IntRing)  # start - deadline
+    duration_ns: IntRing = field(default_factory=IntRing)  # end - start
 
     def add(self, deadline: int, start: int, end: int) -> None:
         self.ticks += 1
