@@ -3,12 +3,17 @@
 Figures
 -------
 replay_rtf            flight seconds per wall second of ``read_log`` + ``replay`` (end to end, as
-                      ``companion replay`` does it); median of 3. The log is the lockstep SITL demo
-                      with a 30 s settle (``replay_demo_log`` = 1; ~37 s of 250 Hz ticks, ~700
-                      telemetry samples/s, every MAVLink message) or, without the demo, a synthetic
-                      60 s flight written through Mission's logging methods.
-replay_core_rtf       the same, replay loop only (reading excluded).
+                      ``companion replay`` does it: only the topics it reads); median of 5. The log
+                      is the lockstep SITL demo with a 53 s settle (``replay_demo_log`` = 1; a 60 s
+                      flight of 250 Hz ticks, ~700 telemetry samples/s, every MAVLink message) or,
+                      without the demo, a synthetic 60 s flight written through Mission's logging
+                      methods.
+replay_core_rtf       the same, ``replay`` only (reading excluded).
 replay_read_s         seconds to read the log; ``replay_flight_s``: its flight (tick) seconds.
+replay_replay_s       seconds of ``replay``: FlightCore construction + the call loop + the comparison.
+replay_bare_core_s    seconds of the FlightCore alone on the same calls (construction + on_sample /
+                      command / tick, nothing else): the part of the replay that is not ours.
+replay_read_share     read / (read + replay): the decoding's share of ``companion replay``.
 replay_real_controller 1 if the real ``companion.controller.pipeline.Controller`` ran, 0 if the
                       stand-in (the controller was not importable).
 record_overhead_us    p99 of the control tick's duration with McapRecorder minus with NullRecorder:
@@ -42,8 +47,8 @@ GROUP = "recording"
 
 # ----------------------------------------------------------------------------- stand-in controller
 class _StubPlan:
-    def __init__(self, tf_s: float) -> None:
-        self.tf_s = tf_s
+    def __init__(self, tf_s: float, t0_s: float = 0.0, h0: float = 0.0) -> None:
+        self.tf_s, self.t0_s, self.h0 = tf_s, t0_s, h0
 
 
 class _StubController:
@@ -55,8 +60,18 @@ class _StubController:
         self.slope_roll, self.t0, self.h0, self.i = slope.roll_rad, None, 0.0, 0.0
 
     def plan(self, est, t_s):
-        self.t0, self.h0 = t_s, est.height_m
-        return _StubPlan(t_s + 4.0)
+        lp = self.compute_plan(self.plan_request(est, t_s))
+        self.install_plan(lp)
+        return lp
+
+    def plan_request(self, est, t_s):          # the core's split plan API (request/compute/install)
+        return (est.height_m, t_s)
+
+    def compute_plan(self, req):
+        return _StubPlan(req[1] + 4.0, req[1], req[0])
+
+    def install_plan(self, lp):
+        self.t0, self.h0 = lp.t0_s, lp.h0
 
     def step(self, est, t_s):
         from companion.types import RateThrustSetpoint
@@ -154,23 +169,44 @@ def write_flight(path: Path, hold_s: float = 55.0, landing_s: float = 4.0, after
             k += 1
 
 
-def write_demo_flight(path: Path) -> bool:
-    """The lockstep SITL demo (real MAVLink, controller, estimator) with a 30 s settle: ~37 s of
-    control ticks at ~700 telemetry samples/s. False if the demo is not available."""
+def write_demo_flight(path: Path, settle_s: float = 53.0) -> bool:
+    """The lockstep SITL demo (real MAVLink, controller, estimator) with a 53 s settle: a 60 s
+    flight of control ticks at ~700 telemetry samples/s. False if the demo is not available."""
     try:
         from companion.config import load_config
         from companion.demo import DemoOptions, run_lockstep
         from companion.recording.mcap_recorder import McapRecorder
     except ImportError:
         return False
-    cfg = load_config(None, {"mission.settle_s": 30.0})
+    cfg = load_config(None, {"mission.settle_s": settle_s})
     with McapRecorder(path, block_when_full=True) as rec:
-        asyncio.run(run_lockstep(cfg, DemoOptions(max_sim_s=80.0), recorder=rec))
+        asyncio.run(run_lockstep(cfg, DemoOptions(max_sim_s=settle_s + 50.0), recorder=rec))
     return True
 
 
-def bench_replay() -> dict[str, float]:
-    from companion.recording.replay import read_log, replay
+def _bare_core(run) -> float:
+    """Seconds of the FlightCore alone on the recorded calls (what the replay cannot make faster)."""
+    from companion.core import FlightCore
+    from companion.recording.replay import CALL_COMMAND, CALL_SAMPLE, build_config
+    cfg, rc, _ = build_config(run)
+    t0 = time.perf_counter()
+    core = FlightCore(cfg, rc_enabled=rc)
+    on_sample, tick, command = core.on_sample, core.tick, core.command
+    for code, t_ns, payload in run.calls:
+        if code == CALL_SAMPLE:
+            on_sample(payload, t_ns)
+        elif code == CALL_COMMAND:
+            try:
+                command(payload[0], t_ns, **payload[1])
+            except (RuntimeError, ValueError, TypeError):
+                pass
+        else:
+            tick(t_ns)
+    return time.perf_counter() - t0
+
+
+def bench_replay(repeats: int = 5) -> dict[str, float]:
+    from companion.recording.replay import REPLAY_KEEP_TOPICS, read_log, replay
     real = _real_controller_available()
     if not real:
         _install_stub()
@@ -182,20 +218,24 @@ def bench_replay() -> dict[str, float]:
             demo = False
         if not demo:
             write_flight(p)
-        rtf, core_rtf, read_s = [], [], []
-        for _ in range(3):
+        rtf, core_rtf, read_s, replay_s, bare_s = [], [], [], [], []
+        for _ in range(repeats):
             t0 = time.perf_counter()
-            run = read_log(p)
+            run = read_log(p, keep_topics=REPLAY_KEEP_TOPICS)      # as `companion replay` reads it
             t1 = time.perf_counter()
             rep = replay(run)
             t2 = time.perf_counter()
             rtf.append(rep.flight_s / (t2 - t0))
             core_rtf.append(rep.flight_s / (t2 - t1))
             read_s.append(t1 - t0)
+            replay_s.append(t2 - t1)
             if not rep.identical:
                 raise RuntimeError(f"replay not bit-identical (max diff {rep.max_setpoint_abs_diff})")
+            bare_s.append(_bare_core(run))
+    r, c = statistics.median(read_s), statistics.median(replay_s)
     return {"replay_rtf": statistics.median(rtf), "replay_core_rtf": statistics.median(core_rtf),
-            "replay_read_s": statistics.median(read_s), "replay_flight_s": rep.flight_s,
+            "replay_read_s": r, "replay_replay_s": c, "replay_bare_core_s": statistics.median(bare_s),
+            "replay_read_share": r / (r + c), "replay_flight_s": rep.flight_s,
             "replay_real_controller": float(real), "replay_demo_log": float(demo)}
 
 
@@ -263,8 +303,8 @@ async def _block(rec, seconds: float) -> tuple[float, float]:
         return count < n_ticks
 
     await run_fixed_rate(clock, 4_000_000, tick, stats=stats, on_timing=_make_on_timing(rec))
-    dur = np.asarray(stats.duration_ns[10:], dtype=float) / 1e3
-    late = np.asarray(stats.lateness_ns[10:], dtype=float) / 1e3
+    dur = np.asarray(list(stats.duration_ns)[10:], dtype=float) / 1e3      # (a deque: a ring)
+    late = np.asarray(list(stats.lateness_ns)[10:], dtype=float) / 1e3
     return float(np.percentile(dur, 99)), float(np.percentile(late, 99))
 
 

@@ -35,6 +35,9 @@ def _add_common_config(p: argparse.ArgumentParser) -> None:
     p.add_argument("--slope-roll-deg", type=float, help="slope roll inclination (deg); overrides slope.roll_deg")
     p.add_argument("--slope-pitch-deg", type=float, help="slope pitch inclination (deg); overrides slope.pitch_deg")
     p.add_argument("--log", metavar="FILE", help="write an MCAP log of the run to FILE")
+    p.add_argument("--foxglove", metavar="[HOST:]PORT",
+                   help="live view: serve the log's channels to the Foxglove app over WebSocket "
+                        "(e.g. 8765 on 127.0.0.1, or 0.0.0.0:8765; 0 = a free port); needs foxglove-sdk")
     p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
 
 
@@ -142,8 +145,12 @@ async def _fly(args: argparse.Namespace) -> int:
     signing_kw: dict[str, Any] = {}
     if args.signing_key:
         from companion.link.signing import signing_from_file
-        signing_kw["signing"] = signing_from_file(args.signing_key, backend=cfg.link.backend)
-    rec = _open_recorder(args.log, cfg, metadata={
+        signing_kw["signing"] = signing_from_file(args.signing_key, require=cfg.link.require_signing,
+                                                  backend=cfg.link.backend)
+        if cfg.link.backend == "pymavlink":
+            signing_kw["lock_peer"] = cfg.link.lock_peer
+    live = _open_live(args)
+    rec = _open_recorder(args.log, cfg, live=live, metadata={
         "command": "fly", "url": cfg.link.url, "backend": cfg.link.backend,
         "slope_roll_deg": cfg.slope.roll_deg, "slope_pitch_deg": cfg.slope.pitch_deg,
         "takeover": args.takeover, "rc_enabled": not args.no_rc})
@@ -179,6 +186,8 @@ async def _fly(args: argparse.Namespace) -> int:
     finally:
         await link.close()
         rec.close()
+        if live is not None:
+            live.stop()
     if res.ok:
         print(f"landed and disarmed (loop: {res.loop.ticks} ticks, {res.loop.missed} missed)")
         return EXIT_OK
@@ -186,19 +195,33 @@ async def _fly(args: argparse.Namespace) -> int:
     return EXIT_FAILSAFE
 
 
-def _open_recorder(path: str | None, cfg, *, lockstep: bool = False,
+def _open_live(args: argparse.Namespace) -> Any:
+    """The ``--foxglove`` live view (a running server), or None. LiveViewError: one-line reason."""
+    spec = getattr(args, "foxglove", None)
+    if spec is None:
+        return None
+    from companion.recording.foxglove_live import open_live
+    live = open_live(spec)
+    print(f"foxglove live view: {live.url} (Foxglove app: Open connection -> Foxglove WebSocket)",
+          file=sys.stderr)
+    return live
+
+
+def _open_recorder(path: str | None, cfg, *, lockstep: bool = False, live: Any = None,
                    metadata: dict[str, Any] | None = None, params_files: list[str] | None = None) -> Any:
-    """An MCAP recorder (or a null one without ``--log``), with the run's metadata, the params
-    files as attachments, and the text log forwarded to ``/log``.
+    """An MCAP recorder (or a null one without ``--log`` and ``--foxglove``), with the run's
+    metadata, the params files as attachments, and the text log forwarded to ``/log``. With a
+    ``live`` view (see :func:`_open_live`) the same channels also go to the Foxglove app; without
+    ``path`` only there.
 
     In lockstep nothing waits on the wall clock, so the recorder blocks instead of dropping when
     its queue is full: a demo log is complete.
     """
     from companion.recording.base import NullRecorder
-    if not path:
+    if not path and live is None:
         return NullRecorder()
     from companion.recording.mcap_recorder import McapLogHandler, McapRecorder
-    rec = McapRecorder(path, block_when_full=lockstep,
+    rec = McapRecorder(path or None, block_when_full=lockstep, live=live,
                        run_metadata={k: str(v) for k, v in (metadata or {}).items()})
     for f in params_files or []:
         try:
@@ -252,17 +275,26 @@ def _demo_table(rows: list[tuple[str, dict[str, Any]]]) -> str:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from companion.demo import DemoOptions, run_lockstep
-
     if args.campaign_run:
         return _demo_campaign_run(args)
     cfg = _load_cfg(args)
     variants = [("RC on", True), ("RC off", False)] if args.compare else [
         ("RC off" if args.no_rc else "RC on", not args.no_rc)]
-    rows = []
-    all_ok = True
     if args.seeds:
         return _demo_seeds(args, cfg, variants)
+    live = _open_live(args)
+    try:
+        return _demo_variants(args, cfg, variants, live)
+    finally:
+        if live is not None:
+            live.stop()
+
+
+def _demo_variants(args: argparse.Namespace, cfg, variants, live: Any) -> int:
+    from companion.demo import DemoOptions, run_lockstep
+
+    rows = []
+    all_ok = True
     for i, (name, rc) in enumerate(variants):
         opts = DemoOptions(slope_roll_deg=cfg.slope.roll_deg, slope_pitch_deg=cfg.slope.pitch_deg,
                            height_m=args.height, seed=args.seed, rc=rc, mismatch=args.mismatch,
@@ -273,7 +305,7 @@ def _demo(args: argparse.Namespace) -> int:
             log_path = log_path.replace(".mcap", "") + "_norc.mcap"
         run_cfg = _variant_cfg(args, cfg, rc)
         from companion.demo import DEFAULT_PARAMS_FILE
-        rec = _open_recorder(log_path, run_cfg, lockstep=True, metadata={
+        rec = _open_recorder(log_path, run_cfg, lockstep=True, live=live, metadata={
             "command": "demo", "seed": opts.seed, "slope_roll_deg": opts.slope_roll_deg,
             "slope_pitch_deg": opts.slope_pitch_deg, "height_m": opts.height_m,
             "mismatch": opts.mismatch, "wind_m_s": opts.wind_m_s, "gust_m_s": opts.gust_m_s,
@@ -285,7 +317,8 @@ def _demo(args: argparse.Namespace) -> int:
                 from companion.demo import LockstepRun
                 from companion.link.signing import apply_lockstep_signing, load_key_file
                 lockstep = LockstepRun(run_cfg, opts, rec)
-                apply_lockstep_signing(lockstep, load_key_file(args.signing_key))
+                apply_lockstep_signing(lockstep, load_key_file(args.signing_key),
+                                       require=run_cfg.link.require_signing)
                 res = asyncio.run(lockstep.run())
             else:
                 res = asyncio.run(run_lockstep(run_cfg, opts, recorder=rec))
@@ -317,12 +350,15 @@ def _demo_campaign_run(args: argparse.Namespace) -> int:
         print(f"warning: {warn}", file=sys.stderr)
     overrides, spec = demo_options_for(seed, index, args.envelope, rc=not args.no_rc)
     cfg = _load_cfg(args, overrides)
-    rec = _open_recorder(args.log, cfg, lockstep=True,
+    live = _open_live(args)
+    rec = _open_recorder(args.log, cfg, lockstep=True, live=live,
                          metadata={"command": "demo --campaign-run", "campaign_run": args.campaign_run})
     try:
         res = asyncio.run(spec.run(cfg, rec))
     finally:
         rec.close()
+        if live is not None:
+            live.stop()
     print(f"slope-lander demo: campaign run {args.campaign_run}")
     print(_demo_table([("run", res.metrics)]))
     if args.json:

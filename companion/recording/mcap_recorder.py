@@ -56,6 +56,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from mcap.data_stream import RecordBuilder
+from mcap.records import ChunkIndex
 from mcap.writer import CompressionType, Writer
 
 from companion.errors import CompanionError
@@ -331,13 +333,71 @@ _MSG, _MAV, _META, _ATT = 0, 1, 2, 3
 
 
 class _Channel:
-    __slots__ = ("id", "topic", "kinds", "ok_sigs", "seq_extra")
+    __slots__ = ("id", "topic", "kinds", "ok_sigs", "live")
 
     def __init__(self, cid: int, topic: str, kinds: dict[str, str | None]) -> None:
         self.id = cid
         self.topic = topic
         self.kinds = kinds              # field -> JSON kind declared in the schema (None: open)
         self.ok_sigs: set[tuple] = set()
+        self.live: Any = None           # the live view's channel (FoxgloveLive.channel), if any
+
+
+class _PackedRecords:
+    """Summary records already serialized: what the mcap ``Writer`` keeps per chunk, packed.
+
+    The ``Writer`` keeps one :class:`mcap.records.ChunkIndex` per chunk for the summary (a
+    dataclass with a dict of message-index offsets per channel: ~2.6 KB of Python objects per
+    chunk with ~30 channels, ~0.4 MB per minute at the 2-3 chunks/s of a flight). Stored as the
+    bytes the summary will hold it is ~0.4 KB. ``Writer.finish`` only calls ``write(builder)`` on
+    each entry of its list, so one of these in place of the ChunkIndex objects writes the same
+    summary, byte for byte.
+    """
+
+    __slots__ = ("data", "count")
+
+    def __init__(self) -> None:
+        self.data = bytearray()
+        self.count = 0
+
+    def write(self, stream: RecordBuilder) -> None:
+        stream.write(bytes(self.data))
+
+
+class _NoFileWriter:
+    """Stands in for the mcap ``Writer`` when only the live view is wanted (no ``--log``)."""
+
+    def __init__(self) -> None:
+        self._ids = 0
+
+    def _next(self) -> int:
+        self._ids += 1
+        return self._ids
+
+    def start(self, *a: Any, **k: Any) -> None:
+        pass
+
+    def register_schema(self, *a: Any, **k: Any) -> int:
+        return self._next()
+
+    def register_channel(self, *a: Any, **k: Any) -> int:
+        return self._next()
+
+    def add_message(self, *a: Any, **k: Any) -> None:
+        pass
+
+    add_metadata = add_attachment = flush = finish = add_message
+
+
+class _NoFile:
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def fileno(self) -> int:
+        raise OSError("no log file")
 
 
 class McapRecorder:
@@ -345,8 +405,8 @@ class McapRecorder:
 
     Parameters
     ----------
-    path : str or Path
-        Output file (created or truncated).
+    path : str or Path or None
+        Output file (created or truncated). None: no file (only the ``live`` view is fed).
     chunk_size : int
         Uncompressed bytes after which a chunk is finished (256 KiB: at most that much in memory).
     flush_interval_s : float
@@ -364,6 +424,10 @@ class McapRecorder:
         Logging this topic wakes the writer at once (default ``/loop/timing``, the last message of
         every control tick), so the encoding runs in the idle time right after a tick instead of
         overlapping the next deadline. None: the writer only polls every ``poll_interval_s``.
+    live : FoxgloveLive, optional
+        A running live view (:mod:`companion.recording.foxglove_live`): every channel and message
+        written to the file also goes to it, from the writer thread (the same JSON bytes, the same
+        log_time). The recorder unadvertises its channels on close; the caller stops the server.
     block_when_full : bool
         For lockstep / offline runs only (simulated time, nothing real waits): when the queue is
         full, ``log`` waits (up to ``block_timeout_s``) until the writer has drained it to half
@@ -390,7 +454,8 @@ class McapRecorder:
                  flush_interval_s: float = 1.0, queue_max: int = 100_000,
                  compression: str = "zstd", run_metadata: dict[str, Any] | None = None,
                  pose_from_estimate: bool = True, fsync: bool = False,
-                 wake_topic: str | None = "/loop/timing", block_when_full: bool = False) -> None:
+                 wake_topic: str | None = "/loop/timing", block_when_full: bool = False,
+                 live: Any = None) -> None:
         if chunk_size <= 0:
             raise ValueError(f"chunk_size must be > 0, got {chunk_size}")
         if not (flush_interval_s > 0 and math.isfinite(flush_interval_s)):
@@ -401,7 +466,9 @@ class McapRecorder:
                 "none": CompressionType.NONE}.get(compression)
         if comp is None:
             raise ValueError(f"compression = {compression!r}: expected 'zstd', 'lz4' or 'none'")
-        self.path = Path(path)
+        self.path = Path(path) if path is not None else None
+        self._live = live
+        self._live_tf: tuple[Any, bytes] | None = None   # re-sent every flush for late live clients
         self.flush_interval_s = float(flush_interval_s)
         self.queue_max = int(queue_max)
         self._pose = pose_from_estimate
@@ -418,14 +485,23 @@ class McapRecorder:
         self._failed: BaseException | None = None
         self.last_t_ns = 0              # newest t_ns seen by log(); McapLogHandler's default clock
         self._channels: dict[str, _Channel] = {}
+        self._packed = _PackedRecords()
+        self._next_flush = math.inf
         self._seq = 0
         self._tf_sent = False
-        try:
-            self._file = open(self.path, "wb")
-        except OSError as exc:
-            raise RecordingError(f"cannot create log file {self.path}: {exc.strerror or exc}") from exc
         from companion import __version__
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=comp)
+        if self.path is None:
+            if live is None:
+                raise ValueError("McapRecorder needs a path or a live view")
+            self._file: Any = _NoFile()
+            self._fsync = False
+            self._writer: Any = _NoFileWriter()
+        else:
+            try:
+                self._file = open(self.path, "wb")
+            except OSError as exc:
+                raise RecordingError(f"cannot create log file {self.path}: {exc.strerror or exc}") from exc
+            self._writer = Writer(self._file, chunk_size=chunk_size, compression=comp)
         self._writer.start(profile="", library=f"slope-lander/{__version__} mcap-python")
         self._writer.add_metadata("run", collect_run_metadata(run_metadata))
         self._file.flush()
@@ -531,16 +607,14 @@ class McapRecorder:
     def _run(self) -> None:
         w = self._writer
         try:
-            next_flush = time.monotonic() + self.flush_interval_s
+            self._next_flush = time.monotonic() + self.flush_interval_s
             while True:
                 self._wake.wait(self.poll_interval_s)
                 self._wake.clear()
                 stopping = self._stop.is_set()
                 self._drain(yielding=not stopping)
-                now = time.monotonic()
-                if now >= next_flush and not stopping:
-                    self._flush()
-                    next_flush = now + self.flush_interval_s
+                if not stopping:
+                    self._maybe_flush()
                 if stopping:
                     self._drain(yielding=False)
                     self._write_stats()
@@ -550,19 +624,56 @@ class McapRecorder:
                     self._file.flush()
                     if self._fsync:
                         os.fsync(self._file.fileno())
+                    self._close_live()
                     return
         except BaseException as exc:  # noqa: BLE001 (a dead writer must not kill the flight)
             self._failed = exc
             log.exception("mcap recorder: writer thread failed; logging stops")
             self._closed = True
             self._q.clear()
+            self._close_live()
+
+    def _close_live(self) -> None:
+        if self._live is not None:
+            try:
+                self._live.close_channels()
+            except Exception:  # noqa: BLE001
+                pass
 
     def _flush(self) -> None:
         self._write_stats()
+        if self._live_tf is not None:        # the static transform, again for clients that joined later
+            ch, data = self._live_tf
+            self._live.log(ch.live, data, self.last_t_ns)
         self._writer.flush()
         if self._fsync:
             os.fsync(self._file.fileno())
         self._stats.flushes += 1
+        self._pack_chunk_indexes()
+
+    def _pack_chunk_indexes(self) -> None:
+        """Replace the Writer's per-chunk ChunkIndex objects by their serialized bytes (bounded
+        memory: ~0.4 KB per chunk instead of ~2.6 KB). Leaves the list alone if it is not what
+        mcap 1.x keeps there (another mcap version: correct output wins over memory)."""
+        lst = getattr(self._writer, "_Writer__chunk_indices", None)
+        if not isinstance(lst, list) or not lst:
+            return
+        packed = self._packed
+        new = lst[1:] if lst[0] is packed else lst
+        if not new or not all(type(ci) is ChunkIndex for ci in new):
+            return
+        b = RecordBuilder()
+        for ci in new:
+            ci.write(b)
+        packed.data += b.end()
+        packed.count += len(new)
+        lst[:] = [packed]
+
+    def _maybe_flush(self) -> None:
+        now = time.monotonic()
+        if now >= self._next_flush:
+            self._flush()
+            self._next_flush = now + self.flush_interval_s
 
     def _drain(self, yielding: bool) -> None:
         q = self._q
@@ -588,6 +699,9 @@ class McapRecorder:
             if yielding and clock() > end:
                 if len(q) < self.greedy_backlog:
                     time.sleep(self.yield_s)
+                # a queue that never empties (lockstep, a backlog) must not hold off the
+                # flush (crash safety) and the chunk-index packing (memory)
+                self._maybe_flush()
                 end = clock() + self.slice_s
 
     def _write_item(self, item: tuple) -> None:
@@ -628,9 +742,12 @@ class McapRecorder:
         else:
             name = schema["title"]
             kinds = {}
-        sid = self._writer.register_schema(name, "jsonschema", json.dumps(schema).encode())
+        schema_data = json.dumps(schema).encode()
+        sid = self._writer.register_schema(name, "jsonschema", schema_data)
         cid = self._writer.register_channel(topic, "json", sid)
         ch = _Channel(cid, topic, kinds)
+        if self._live is not None:
+            ch.live = self._live.channel(topic, name, schema_data)
         self._channels[topic] = ch
         self._stats.channels += 1
         return ch
@@ -653,7 +770,7 @@ class McapRecorder:
             if self._stats.encode_errors <= 5:
                 log.warning("mcap recorder: cannot encode a %s message: %s", topic, exc)
             return
-        self._add(ch.id, t_ns, data)
+        self._add(ch, t_ns, data)
 
     def _encode_slow(self, ch: _Channel, fields: dict[str, Any], check: bool,
                      sig: tuple | None = None) -> str:
@@ -691,7 +808,7 @@ class McapRecorder:
             clean_out[_NONFINITE_KEY] = ";".join(infs)
         return _dumps(clean_out)
 
-    def _add(self, cid: int, t_ns: int, data: str) -> None:
+    def _add(self, ch: _Channel, t_ns: int, data: str) -> bytes:
         t_ns = int(t_ns)                    # validated here: a bad value inside the mcap Writer
         if t_ns < 0:                        # would leave a half-written record in the chunk
             self._stats.negative_times += 1
@@ -699,9 +816,12 @@ class McapRecorder:
         elif t_ns >= 1 << 64:
             t_ns = (1 << 64) - 1
         self._seq = seq = (self._seq + 1) & 0xFFFFFFFF
-        self._writer.add_message(cid, log_time=t_ns, data=data.encode(), publish_time=t_ns,
-                                 sequence=seq)
+        raw = data.encode()
+        self._writer.add_message(ch.id, log_time=t_ns, data=raw, publish_time=t_ns, sequence=seq)
         self._stats.written += 1
+        if ch.live is not None:
+            self._live.log(ch.live, raw, t_ns)
+        return raw
 
     # ----------------------------------------------------------- derived / well-known topics
     @staticmethod
@@ -718,7 +838,7 @@ class McapRecorder:
                "file": str(fields.get("file", "")),
                "line": max(0, int(fields.get("line", 0) or 0))}
         ch = self._channels.get("/log") or self._channel("/log", msg)
-        self._add(ch.id, t_ns, _dumps(msg))
+        self._add(ch, t_ns, _dumps(msg))
 
     def _write_pose(self, t_ns: int, e: dict[str, Any]) -> None:
         try:
@@ -739,11 +859,13 @@ class McapRecorder:
             tf = {"timestamp": stamp, "parent_frame_id": "world", "child_frame_id": "ned",
                   "translation": {"x": 0.0, "y": 0.0, "z": 0.0}, "rotation": _NED_IN_WORLD_Q}
             ch = self._channels.get("/tf") or self._channel("/tf", tf)
-            self._add(ch.id, t_ns, _dumps(tf))
+            raw = self._add(ch, t_ns, _dumps(tf))
+            if ch.live is not None:
+                self._live_tf = (ch, raw)
         msg = {"timestamp": stamp, "frame_id": "ned",
                "pose": {"position": pos, "orientation": q}}
         ch = self._channels.get("/pose") or self._channel("/pose", msg)
-        self._add(ch.id, t_ns, _dumps(msg))
+        self._add(ch, t_ns, _dumps(msg))
 
     def _write_stats(self) -> None:
         st = self._stats

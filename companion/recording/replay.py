@@ -34,6 +34,10 @@ from typing import Any, Iterable
 import numpy as np
 
 from mcap.data_stream import ReadDataStream
+try:                                   # 3-5x faster JSON decoding (declared dependency; json fallback)
+    import orjson as _orjson
+except ImportError:  # pragma: no cover
+    _orjson = None
 from mcap.records import Attachment, Header, Metadata
 
 from companion.errors import CompanionError, ConfigError
@@ -49,11 +53,23 @@ SETPOINT_FIELDS = ("roll_rate_rad_s", "pitch_rate_rad_s", "yaw_rate_rad_s", "thr
 
 _MAGIC = b"\x89MCAP0\r\n"
 _OP_HEADER, _OP_FOOTER, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x01, 0x02, 0x04, 0x05, 0x06
-_OP_ATTACHMENT, _OP_METADATA, _OP_DATA_END = 0x09, 0x0C, 0x0F
+_OP_MESSAGE_INDEX, _OP_ATTACHMENT, _OP_METADATA, _OP_DATA_END = 0x07, 0x09, 0x0C, 0x0F
 _MSG_HEAD = struct.Struct("<HIQQ")     # channel_id, sequence, log_time, publish_time
 _CHUNK_HEAD = struct.Struct("<QQQI")   # message start/end time, uncompressed size, crc
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
 _OPLEN = struct.Struct("<BQ")
+_IDX_ENTRY = struct.Struct("<QQ")      # message index entry: log_time, offset in the chunk
+_FOOTER = struct.Struct("<BQQQI")      # opcode, length, summary start, summary offset start, crc
+
+
+def _json_loads(data: bytes | str) -> Any:
+    """JSON text -> Python (orjson when installed; the stdlib for what orjson refuses, e.g. NaN)."""
+    if _orjson is not None:
+        try:
+            return _orjson.loads(data)
+        except _orjson.JSONDecodeError:
+            pass
+    return json.loads(data)
 
 CALL_SAMPLE, CALL_COMMAND, CALL_TICK = 0, 1, 2
 #: seconds between two progress lines of a long replay
@@ -111,7 +127,7 @@ class RecordedRun:
             got = []
             for t, data in self._raw.get(topic, ()):
                 try:
-                    got.append((t, _restore_nonfinite(json.loads(data))))
+                    got.append((t, _restore_nonfinite(_json_loads(data))))
                 except (ValueError, UnicodeDecodeError):
                     continue
             self._decoded[topic] = got
@@ -125,7 +141,7 @@ class RecordedRun:
         i = bisect.bisect_right(raw, t_ns, key=lambda r: r[0]) - 1
         if i >= 0 and raw[i][0] == t_ns:
             try:
-                return _restore_nonfinite(json.loads(raw[i][1]))
+                return _restore_nonfinite(_json_loads(raw[i][1]))
             except ValueError:
                 return None
         return None
@@ -214,17 +230,25 @@ def _sample_builders() -> dict[str, Any]:
         if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)) or cls.__module__ != t.__name__:
             continue
         names = tuple(f.name for f in dataclasses.fields(cls) if f.init)
+        # fields declared as tuples (logged as JSON arrays): converted without a per-value test
+        seq = tuple(i for i, f in enumerate(dataclasses.fields(cls))
+                    if f.init and str(f.type).startswith("tuple"))
 
-        def build(d: dict[str, Any], cls=cls, names=names) -> Any:
+        def build(d: dict[str, Any], cls=cls, names=names, seq=seq, get=list.__getitem__) -> Any:
             try:
-                vals = [d[n] for n in names]
+                vals = list(map(d.__getitem__, names))
             except KeyError:                      # an older/newer log: defaults (or TypeError) decide
                 return cls(**{n: d[n] for n in names if n in d})
-            for i, v in enumerate(vals):
-                if v is None:
-                    vals[i] = nan
-                elif type(v) is list:
+            for i in seq:
+                v = vals[i]
+                if type(v) is list:
                     vals[i] = tuple(v) if None not in v else tuple(nan if x is None else x for x in v)
+            if None in vals or list in map(type, vals):
+                for i, v in enumerate(vals):
+                    if v is None:
+                        vals[i] = nan
+                    elif type(v) is list:
+                        vals[i] = tuple(v) if None not in v else tuple(nan if x is None else x for x in v)
             return cls(*vals)
         out[name] = build
     return out
@@ -240,9 +264,14 @@ class _Scanner:
     """Walks MCAP records (top level and inside chunks) into a RecordedRun.
 
     A hand-written record walk instead of ``mcap.stream_reader.StreamReader``: the same records,
-    but message indexes are skipped unparsed and messages of unneeded channels cost one dict
-    lookup, which makes reading ~2x faster. Like the StreamReader recovery loop it stops at the
-    first incomplete record, so a crash-truncated file yields every complete chunk.
+    but messages of unneeded channels are never looked at. A chunk whose Message Index records
+    follow it (the MCAP writers write one per channel per chunk) and whose channels are all known
+    is read through the index: only the wanted messages are sliced out (by offset, so the call
+    order is the recorded one), the others are just counted. Any other chunk (no or incomplete
+    index, a channel first seen in it, an index that does not match) is walked record by record.
+    The channels come from the summary when the file has one. Like the StreamReader recovery
+    loop it stops at the first incomplete record, so a crash-truncated file yields every complete
+    chunk. Replay inputs are decoded with orjson, one call per chunk.
     """
 
     def __init__(self, run: RecordedRun, keep: Any) -> None:
@@ -255,7 +284,9 @@ class _Scanner:
         self.n_messages = 0
         self.t_min: int | None = None
         self.t_max: int | None = None
-        self._loads = json.JSONDecoder().decode
+        self._loads = _orjson.loads if _orjson is not None else json.loads
+        self.indexed_chunks = 0
+        self.walked_chunks = 0
 
     def channel(self, cid: int, topic: str, encoding: str) -> None:
         if cid in self.handlers:
@@ -295,7 +326,7 @@ class _Scanner:
     def decode(self, h: int, log_time: int, data: bytes) -> None:
         """A replay-input or setpoint message."""
         try:
-            d = self._loads(data.decode())
+            d = _json_loads(bytes(data))
         except (ValueError, UnicodeDecodeError):
             self.run.bad_samples += 1
             return
@@ -307,17 +338,28 @@ class _Scanner:
         ``/core/tick`` payloads (``{"t_ns":N}``) are parsed without JSON; order is kept.
         """
         try:
-            objs = self._loads("[" + b",".join(b[2] for b in batch if b[0] != _H_TICK).decode() + "]")
+            objs = self._loads(b"[" + b",".join([b[2] for b in batch if b[0] != _H_TICK]) + b"]")
         except (ValueError, UnicodeDecodeError):
             objs = None
         if objs is None or len(objs) != sum(1 for b in batch if b[0] != _H_TICK):
             for h, t, data in batch:
                 self.decode(h, t, data)
             return
-        use, calls = self.use, self.run.calls
+        use, calls, builders = self.use, self.run.calls, self.builders
         it = iter(objs)
         for h, t, data in batch:
-            if h == _H_TICK:
+            if h == _H_SAMPLE:                  # the common case, inlined (use() does the rest)
+                d = next(it)
+                if type(d) is dict and "_nonfinite" not in d:
+                    b = builders.get(d.get("kind"))
+                    if b is not None:
+                        try:
+                            calls.append((CALL_SAMPLE, t, b(d)))
+                            continue
+                        except (TypeError, ValueError):
+                            pass
+                use(h, t, d)
+            elif h == _H_TICK:
                 if data[:8] == b'{"t_ns":' and data[-1:] == b"}":
                     try:
                         calls.append((CALL_TICK, int(data[8:-1]), None))
@@ -417,14 +459,33 @@ class _Scanner:
         unpack_oplen, unpack_head = _OPLEN.unpack_from, _MSG_HEAD.unpack_from
         handlers, counts, raw = self.handlers, self.counts, self.run._raw
         topic_of = self.topic_of
+        pending: tuple[int, int] | None = None    # a top-level chunk waiting for its message indexes
+        index: dict[int, tuple[int, int]] = {}    # its indexes: channel id -> (entries offset, count)
         while off + 9 <= n:
             op, length = unpack_oplen(buf, off)
             body = off + 9
             end = body + length
             if end > n:
                 if top:
+                    if pending is not None:         # its index may be cut short: walk the chunk
+                        self._chunk(buf, pending[0], pending[1], None)
                     return off, False
                 raise ValueError("record runs past the end of its chunk")
+            if top:
+                if op == _OP_MESSAGE_INDEX and pending is not None:
+                    (cid,) = _U16.unpack_from(buf, body)
+                    (nbytes,) = _U32.unpack_from(buf, body + 2)
+                    if 6 + nbytes <= length:
+                        index[cid] = (body + 6, nbytes // 16)
+                    off = end
+                    continue
+                if pending is not None:             # the chunk's index run is over: read the chunk
+                    self._chunk(buf, pending[0], pending[1], index)
+                    pending, index = None, {}
+                if op == _OP_CHUNK:
+                    pending = (body, end)
+                    off = end
+                    continue
             if op == _OP_MESSAGE and not top:
                 cid, _seq, log_time, _pub = unpack_head(buf, body)
                 h = handlers.get(cid)
@@ -440,7 +501,7 @@ class _Scanner:
                 cid, _seq, log_time, _pub = unpack_head(buf, body)
                 self.message(cid, log_time, bytes(buf[body + 22:end]))
             elif op == _OP_CHUNK:
-                self._chunk(buf, body, end)
+                self._chunk(buf, body, end, None)
             elif op == _OP_CHANNEL:
                 self._channel_record(buf, body)
             elif top and op in (_OP_DATA_END, _OP_FOOTER):
@@ -455,9 +516,12 @@ class _Scanner:
                 hd = Header.read(ReadDataStream(io.BytesIO(bytes(buf[body:end]))))
                 self.run.library = hd.library
             off = end
+        if pending is not None:
+            self._chunk(buf, pending[0], pending[1], None)
         return off, False
 
-    def _chunk(self, buf: bytes | memoryview, off: int, end: int) -> None:
+    def _chunk(self, buf: bytes | memoryview, off: int, end: int,
+               index: dict[int, tuple[int, int]] | None) -> None:
         t_start, t_end, usize, _crc = _CHUNK_HEAD.unpack_from(buf, off)
         off += 28
         comp, off = _read_str(buf, off)
@@ -467,11 +531,87 @@ class _Scanner:
             raise ValueError("chunk data runs past its record")
         data = _decompress(comp, bytes(buf[off:off + clen]), usize)
         before = sum(self.counts.values())
-        self.records(data, 0, len(data), top=False)
+        if not (index and self._chunk_indexed(buf, index, data)):
+            self.walked_chunks += 1
+            self.records(data, 0, len(data), top=False)
         got = sum(self.counts.values()) - before
         if got:
             self.n_messages += got
             self._times(t_start, t_end)
+
+    def _chunk_indexed(self, buf: bytes | memoryview, index: dict[int, tuple[int, int]],
+                       data: bytes) -> bool:
+        """Read one decompressed chunk through its message indexes; False: walk it instead."""
+        handlers = self.handlers
+        if any(cid not in handlers for cid in index):
+            return False        # a channel first seen here: its record is in this chunk, walk it
+        n = len(data)
+        unpack_oplen = _OPLEN.unpack_from
+        iter_entries = _IDX_ENTRY.iter_unpack
+        calls: list[tuple[int, int, int]] = []          # (offset, handler, log_time)
+        raws: list[tuple[str, list[tuple[int, bytes]]]] = []
+        counted: list[tuple[int, int]] = []
+        try:
+            for cid, (start, count) in index.items():
+                counted.append((cid, count))
+                h = handlers[cid]
+                if h == _H_IGNORE or count == 0:
+                    continue
+                entries = iter_entries(buf[start:start + 16 * count])
+                if h == _H_RAW:
+                    got = []
+                    for log_time, o in entries:
+                        op, length = unpack_oplen(data, o)
+                        e = o + 9 + length
+                        if op != _OP_MESSAGE or e > n:
+                            return False
+                        got.append((o, log_time, data[o + 31:e]))
+                    got.sort()
+                    raws.append((self.topic_of[cid], [(t, d) for _, t, d in got]))
+                else:
+                    calls.extend((o, h, log_time) for log_time, o in entries)
+            calls.sort()
+            batch = []
+            add = batch.append
+            for o, h, log_time in calls:
+                op, length = unpack_oplen(data, o)
+                e = o + 9 + length
+                if op != _OP_MESSAGE or e > n:
+                    return False
+                add((h, log_time, data[o + 31:e]))
+        except struct.error:
+            return False
+        counts, raw = self.counts, self.run._raw
+        for cid, count in counted:
+            counts[cid] += count
+        for topic, msgs in raws:
+            raw[topic].extend(msgs)
+        if batch:
+            self.decode_batch(batch)
+        self.indexed_chunks += 1
+        return True
+
+    def summary_channels(self, buf: bytes) -> None:
+        """Register the channels of the summary section (a complete file), so that every chunk can
+        be read through its index. A missing or unreadable summary is ignored (chunks are walked)."""
+        n = len(buf)
+        if n < len(_MAGIC) * 2 + _FOOTER.size or buf[n - len(_MAGIC):] != _MAGIC:
+            return
+        try:
+            op, length, start, _ofs, _crc = _FOOTER.unpack_from(buf, n - len(_MAGIC) - _FOOTER.size)
+            if op != _OP_FOOTER or length != 20 or start == 0 or not len(_MAGIC) <= start < n:
+                return
+            off, stop = start, n - len(_MAGIC) - _FOOTER.size
+            while off + 9 <= stop:
+                op, length = _OPLEN.unpack_from(buf, off)
+                body = off + 9
+                off = body + length
+                if off > stop:
+                    return
+                if op == _OP_CHANNEL:
+                    self._channel_record(buf, body)
+        except (struct.error, UnicodeDecodeError):
+            return
 
     def _channel_record(self, buf: bytes | memoryview, off: int) -> None:
         (cid,) = _U16.unpack_from(buf, off)
@@ -546,6 +686,7 @@ def read_log(path: str | Path, *, keep_topics: Iterable[str] | None = None,
         raise ReplayError(f"cannot read log file {p}: {exc.strerror or exc}") from None
     if not buf.startswith(_MAGIC):
         raise ReplayError(f"{p} is not an MCAP file (bad magic bytes)")
+    sc.summary_channels(buf)
     try:
         off, complete = sc.records(buf, len(_MAGIC), len(buf), top=True)
         if not complete and off < len(buf):
@@ -821,12 +962,10 @@ def replay(run: RecordedRun, config_overrides: dict[str, Any] | None = None, *,
     recorded = run.setpoints
     used: dict[int, int] = {}
     nf = len(SETPOINT_FIELDS)
-    fmax = [0.0] * nf
-    fsq = [0.0] * nf
-    t_list: list[float] = []
+    t_list: list[int] = []
     sp_rep: list[tuple] = []
-    sp_rec: list[tuple] = []
-    nan4 = (math.nan,) * nf
+    sp_rec: list[tuple] = []          # (4 values, phase); NaN values where none was recorded
+    nan5 = (math.nan,) * nf + (None,)
     last_landing: tuple[int, Any] | None = None    # (t_ns, TickResult): diag flattened once, at the end
     landing = Phase.LANDING
     prog = _Progress(len(calls), progress)
@@ -869,37 +1008,35 @@ def replay(run: RecordedRun, config_overrides: dict[str, Any] | None = None, *,
             if rec_sp is not None:
                 rep.missing_setpoints += 1
             continue
-        vals = (sp.roll_rate_rad_s, sp.pitch_rate_rad_s, sp.yaw_rate_rad_s, sp.thrust_norm)
-        t_list.append(t_ns * 1e-9)
-        sp_rep.append(vals)
+        t_list.append(t_ns)
+        sp_rep.append((sp.roll_rate_rad_s, sp.pitch_rate_rad_s, sp.yaw_rate_rad_s, sp.thrust_norm))
         if rec_sp is None:
             rep.extra_setpoints += 1
-            sp_rec.append(nan4)
+            sp_rec.append(nan5)
             continue
-        sp_rec.append(rec_sp[:nf])
-        rep.compared_ticks += 1
+        sp_rec.append(rec_sp)
         if rec_sp[nf] is not None and rec_sp[nf] != res.phase.value:
             rep.phase_mismatches += 1
-        any_diff = False
-        for j in range(nf):
-            a, b = vals[j], rec_sp[j]
-            d = a - b
-            if d != 0.0:
-                if d != d:                                   # NaN involved
-                    d = 0.0 if (a != a and b != b) else math.inf
-                else:
-                    d = abs(d)
-                if d > 0.0:
-                    any_diff = True
-                    if d > fmax[j]:
-                        fmax[j] = d
-                    fsq[j] += d * d
-        if any_diff:
-            rep.differing_ticks += 1
-            if rep.first_difference_t_s is None:
-                rep.first_difference_t_s = t_ns * 1e-9
     rep.wall_s = time.perf_counter() - wall0
     prog.finish()
+    # the comparison, vectorized: |replayed - recorded| per field; NaN on both sides is equal,
+    # NaN on one side is an infinite difference
+    a = np.asarray(sp_rep, dtype=float).reshape(-1, nf)
+    b = np.asarray([r[:nf] for r in sp_rec], dtype=float).reshape(-1, nf)
+    compared = np.fromiter((r is not nan5 for r in sp_rec), dtype=bool, count=len(sp_rec))
+    rep.compared_ticks = int(compared.sum())
+    with np.errstate(invalid="ignore"):
+        d = np.where(a == b, 0.0, np.abs(a - b))      # (a == b also for equal infinities)
+    an, bn = np.isnan(a), np.isnan(b)
+    d[an & bn] = 0.0
+    d[an ^ bn] = math.inf
+    d[~compared] = 0.0
+    fmax = d.max(axis=0).tolist() if len(d) else [0.0] * nf
+    fsq = (d * d).sum(axis=0).tolist() if len(d) else [0.0] * nf
+    differ = (d > 0.0).any(axis=1)
+    rep.differing_ticks = int(differ.sum())
+    if rep.differing_ticks:
+        rep.first_difference_t_s = t_list[int(np.argmax(differ))] * 1e-9
     rep.field_max_abs_diff = dict(zip(SETPOINT_FIELDS, fmax))
     n = max(1, rep.compared_ticks)
     rep.field_rms_diff = {k: math.sqrt(s / n) for k, s in zip(SETPOINT_FIELDS, fsq)}
@@ -911,9 +1048,7 @@ def replay(run: RecordedRun, config_overrides: dict[str, Any] | None = None, *,
     if first_tick_ns is not None and last_tick_ns is not None:
         rep.flight_s = (last_tick_ns - first_tick_ns) * 1e-9
     rep.rtf = rep.flight_s / rep.wall_s if rep.wall_s > 0 else math.inf
-    rep.trace = {"t_s": np.asarray(t_list, dtype=float),
-                 "replayed": np.asarray(sp_rep, dtype=float).reshape(-1, nf),
-                 "recorded": np.asarray(sp_rec, dtype=float).reshape(-1, nf)}
+    rep.trace = {"t_s": np.asarray(t_list, dtype=float) * 1e-9, "replayed": a, "recorded": b}
     # predicted touchdown, replayed and recorded
     if last_landing is not None:
         t_ns, res = last_landing

@@ -321,3 +321,29 @@ def test_recorder_crash_loses_at_most_about_one_second(tmp_path):
     lost_s = (kill_ns - run.t_last_ns) * 1e-9
     assert 0.0 <= lost_s <= 1.2, lost_s
     assert len(counter) > 1500                            # ~3.5 s at 1 kHz minus <= 1.2 s
+
+
+def test_recorder_keeps_chunk_indexes_packed_and_the_summary_intact(tmp_path):
+    """Memory stays bounded per chunk: the Writer's ChunkIndex objects are packed to bytes at
+    every flush, and the file's summary still indexes every chunk (the seeking reader uses it)."""
+    p = tmp_path / "packed.mcap"
+    rec = McapRecorder(p, chunk_size=4096, flush_interval_s=0.05)
+    n = 0
+    for burst in range(20):
+        for i in range(200):
+            rec.log(f"/t{i % 7}", n, {"i": n, "x": 0.5 * n})
+            n += 1
+        time.sleep(0.08)                        # let a flush (and the packing) happen
+    held = rec._writer._Writer__chunk_indices
+    assert len(held) <= 50 and rec._packed.count > 0       # old chunks packed into one entry
+    rec.close()
+    with open(p, "rb") as f:
+        r = make_reader(f)
+        summary = r.get_summary()
+        assert len(summary.chunk_indexes) == summary.statistics.chunk_count > 20
+        starts = [ci.chunk_start_offset for ci in summary.chunk_indexes]
+        assert starts == sorted(starts) and len(set(starts)) == len(starts)
+        got = [json.loads(m.data)["i"] for _, ch, m in r.iter_messages() if ch.topic.startswith("/t")]
+    assert got == list(range(n))
+    run = read_log(p)
+    assert sum(run.topic_counts.get(f"/t{k}", 0) for k in range(7)) == n
