@@ -403,6 +403,19 @@ class LateralConfig:
     rate_delay_s : float
         That dead time, s (>= 0): the planned rate command is sent ``latency_s + rate_delay_s``
         early.
+    thrust_delay_s : float
+        Extra dead time of the thrust path the height channel's observer and RC see (on top of
+        ``latency_s``), s: the SITL's 25 ms motor lag as a dead time. Without it the RC misreads the
+        lagging thrust during the flare's falling thrust command (20°: touchdown up to 73 ms late in wind).
+    height_q_rate, height_s_rate : float
+        Height-rate tracking weight (density, 1/(m/s)^2/s) over the last
+        ``height_rate_window_s`` of the plan, and its terminal weight. With the position weight alone,
+        the few mm the vehicle lags the plan at the start of the match window (un-modelled thrust
+        lag, ground effect, observer bias) are caught in the last 50 ms by a dive (20°: touchdown
+        at 0.25 m/s height rate for a 0.14 m/s plan); the rate weight keeps the planned sink rate
+        instead, at the price of touching down a few ms later. 0: the plain height sweep.
+    height_rate_window_s : float
+        That window, s.
     height_q1 : float
         Height tracking weight of the landing plan in the lateral mode, 1/m^2/s (the paper mode keeps
         ``height.q1``): the swoop's vertical drag and the ground effect are disturbances the soft
@@ -465,7 +478,11 @@ class LateralConfig:
     drag_1_s: float = 0.19
     rate_tau_s: tuple[float, float] | None = (0.043, 0.043)
     rate_delay_s: float = 0.022
+    thrust_delay_s: float = 0.025
     height_q1: float = 400.0
+    height_q_rate: float = 3.0
+    height_s_rate: float = 0.0
+    height_rate_window_s: float = 0.15
     rc_f_rad_s: float = 3.0
     rc_order: int = 2
     att_rc_f_rad_s: float | None = 45.0
@@ -486,7 +503,8 @@ class LateralConfig:
             set_(self, nm, _positive(f"lateral.{nm}", getattr(self, nm)))
         for nm in ("q_rate_s_rad2", "s_pos_1_m2", "s_vel_s2_m2", "s_att_1_rad2", "s_rate_s2_rad2",
                    "hold_q_rate_s_rad2", "thrust_reserve_norm", "drag_1_s", "s_tf_fraction",
-                   "min_touchdown_sink_m_s", "correction_deadline_s", "excursion_weight", "rate_delay_s",
+                   "min_touchdown_sink_m_s", "correction_deadline_s", "excursion_weight", "rate_delay_s", "thrust_delay_s",
+                   "height_q_rate", "height_s_rate", "height_rate_window_s",
                    "jerk_weight_s2"):
             set_(self, nm, _nonneg(f"lateral.{nm}", getattr(self, nm)))
         if not isinstance(self.thrust_gain_from_hover, (bool, np.bool_)):

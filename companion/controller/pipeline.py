@@ -84,7 +84,7 @@ from companion.controller.lateral import (
     hold_rows,
     plan_lateral,
 )
-from companion.controller.lqt import LqtPlan, StationaryLaw, hold_plan, stationary_law, sweep
+from companion.controller.lqt import LqtPlan, StationaryLaw, hold_plan, stationary_law, sweep, sweep_ltv
 from companion.controller.models import (
     DiscreteModel,
     LinearModel,
@@ -532,6 +532,7 @@ class Controller:
                 raise type(exc)(f"{ch} (lateral mode): {exc}") from exc
             self._ch[ci] = _Channel(self.observers[ch], self.compensators[ch])
         self._ticks_att, self._frac_att = delay_taps(cfg.latency_s + lc.rate_delay_s, self._dt)
+        self._ticks_z, self._frac_z = delay_taps(cfg.latency_s + lc.thrust_delay_s, self._dt)
         try:
             self.lateral_height_stationary = stationary_law(self.discrete["height"], lc.height_q1, cfg.height.r)
         except (ConfigError, DimensionError) as exc:
@@ -598,7 +599,7 @@ class Controller:
         self._yaw_unw = 0.0
         self._idx = 0
         zero = (0.0,) * 8
-        depth = self._ticks + 2 if not self._lateral else max(self._ticks, self._ticks_att) + 2
+        depth = self._ticks + 2 if not self._lateral else max(self._ticks, self._ticks_att, self._ticks_z) + 2
         self._hist: deque[tuple[float, ...]] = deque([zero] * depth, maxlen=depth)
 
     def _outputs(self, est: StateEstimate) -> tuple[float, float, float, float]:
@@ -796,8 +797,7 @@ class Controller:
         for i, ch in enumerate(CHANNELS):
             cc = cfg.channel(ch)
             if ch == "height":
-                plans.append(sweep(self.discrete[ch], lc.height_q1, cc.s1, cc.r, yr[:, i], t0,
-                                   stationary=self.lateral_height_stationary))
+                plans.append(self._height_sweep(ref, t, yr[:, i], t0))
             elif ch == "yaw":
                 plans.append(sweep(self.discrete[ch], cc.q1, cc.s1, cc.r, yr[:, i], t0, stationary=self.stationary[ch]))
             else:   # stationary hold of the slope attitude: the law after tf
@@ -820,6 +820,36 @@ class Controller:
         lat = (laws[0], laws[1])
         return LandingPlan(ref, tuple(plans), check_clearance(ref, self._slope, self._gear), lat, res,
                            n_steps=n, hover_eff=hover_eff)
+
+    def _height_sweep(self, ref: LandingReference, t: np.ndarray, y_ref: np.ndarray, t0: float) -> LqtPlan:
+        """Lateral mode: the height LQT; with ``lateral.height_q_rate`` > 0 it also weights the height-rate
+        error against the planned rate over the last ``height_rate_window_s`` (and at ``tf``)."""
+        cfg = self._config
+        lc = cfg.lateral
+        cc = cfg.channel("height")
+        dm = self.discrete["height"]
+        st = self.lateral_height_stationary
+        if lc.height_q_rate == 0.0 and lc.height_s_rate == 0.0:
+            return sweep(dm, lc.height_q1, cc.s1, cc.r, y_ref, t0, stationary=st)
+        dt = self._dt
+        n = len(y_ref) - 1
+        _, dyr, _ = ref.evaluate(t)
+        x_ref = np.stack([y_ref, dyr[:, 0]], axis=1)
+        k_w = int(round(lc.height_rate_window_s / dt))
+        q_seq = np.zeros((n, 2, 2))
+        q_seq[:, 0, 0] = lc.height_q1 * dt
+        if k_w > 0:
+            q_seq[max(n - k_w, 0):, 1, 1] = lc.height_q_rate * dt
+        s_mat = np.diag([float(np.asarray(cc.s1, dtype=float).reshape(-1)[0]), lc.height_s_rate])
+        r_mat = np.asarray(cc.r, dtype=float).reshape(1, 1) * dt
+        gains, ff, p0 = sweep_ltv(np.repeat(dm.ad[None], n, axis=0), np.repeat(dm.bd[None], n, axis=0), q_seq,
+                                  r_mat, s_mat, x_ref, np.zeros((n, 1)))
+        k_inf = st.k[None]
+        all_gains = np.concatenate([k_inf, gains, k_inf], axis=0)
+        all_ff = np.concatenate([(st.ff_per_y @ y_ref[:1])[None], ff, (st.ff_per_y @ y_ref[-1:])[None]], axis=0)
+        yy = y_ref.reshape(-1, 1)
+        all_y = np.concatenate([yy[:1], yy[:-1], yy[-1:]], axis=0)
+        return LqtPlan(float(t0), dt, n, all_gains, all_ff, all_y, p0, np.zeros(2), st)
 
     def _sink_beta(self, z0: float, t0: float, dur: float, sink: float) -> float:
         """Smallest height ``beta >= shapes[0].beta`` whose sigmoid descends at least ``sink`` m/s at ``tf``
@@ -1072,6 +1102,15 @@ class Controller:
                           ua[4], g2 * a2[5] + fa * b2[5], g2 * a2[6] + fa * b2[6], ua[7])
                 else:
                     ua = (ua[0], a2[1], a2[2], ua[3], ua[4], a2[5], a2[6], ua[7])
+                # height: the thrust path's own delay (latency + the motors' lag as a dead time)
+                fz = self._frac_z
+                a3 = hist[-1 - self._ticks_z]
+                if fz:
+                    b3 = hist[-2 - self._ticks_z]
+                    g3 = 1.0 - fz
+                    ua = (g3 * a3[0] + fz * b3[0], ua[1], ua[2], ua[3], g3 * a3[4] + fz * b3[4], ua[5], ua[6], ua[7])
+                else:
+                    ua = (a3[0], ua[1], ua[2], ua[3], a3[4], ua[5], ua[6], ua[7])
                 cz = 0.5 * (cz_prev + cz_now)
                 if ok:
                     ch0.update(height, vz, height, ua[4] + cz, ua[0] + cz)
