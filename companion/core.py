@@ -70,6 +70,8 @@ class FlightCore:
         self.last_setpoint: RateThrustSetpoint | None = None
         self.fault: str | None = None
         self.ticks = 0
+        self._checked_est: StateEstimate | None = None
+        self._checked_finite = False
         self.plan_request: Any = None      # pending "plan" (a PlanRequest) until "land"
         self.planned: tuple[Any, Any] | None = None   # (request, LandingPlan) once computed
 
@@ -211,14 +213,16 @@ class FlightCore:
         return TickResult(sp, self.phase, est, diag)
 
     def _check(self, est: StateEstimate, t_ns: int) -> str | None:
-        if not est.is_finite():
+        if est is not self._checked_est:     # the estimator hands out the same object until a sample lands
+            self._checked_est, self._checked_finite = est, est.is_finite()
+        if not self._checked_finite:
             return "estimator fault: non-finite estimate"
         if self.last_att_rx_ns is not None:
             age = (t_ns - self.last_att_rx_ns) * 1e-9
             if age > self.cfg.failsafe.stale_telemetry_s:
                 return f"stale telemetry: no attitude for {age * 1e3:.0f} ms"
-        fault = self.estimator.freshness_fault()
-        if fault is not None:
+        if not est.valid:      # valid is "freshness_fault() is None" for the same inputs
+            fault = self.estimator.freshness_fault() or "estimate not valid"
             return f"estimator fault: {fault}"
         return None
 

@@ -92,9 +92,12 @@ class StateEstimate:
     valid: bool = True
 
     def is_finite(self) -> bool:
-        vals = (self.t_boot_s, self.height_m, self.vz_up_m_s, self.roll_rad, self.pitch_rad,
-                self.yaw_rad, *self.rates_frd_rad_s, *self.pos_ned_m, *self.vel_ned_m_s)
-        return all(math.isfinite(v) for v in vals)
+        # 0*x is 0 for every finite x and NaN for inf/NaN: one isfinite for all 15 (exact, no overflow)
+        r, p, v = self.rates_frd_rad_s, self.pos_ned_m, self.vel_ned_m_s
+        return math.isfinite(
+            0.0 * self.t_boot_s + 0.0 * self.height_m + 0.0 * self.vz_up_m_s + 0.0 * self.roll_rad
+            + 0.0 * self.pitch_rad + 0.0 * self.yaw_rad + 0.0 * r[0] + 0.0 * r[1] + 0.0 * r[2]
+            + 0.0 * p[0] + 0.0 * p[1] + 0.0 * p[2] + 0.0 * v[0] + 0.0 * v[1] + 0.0 * v[2])
 
 
 @dataclass(frozen=True, slots=True)
@@ -107,5 +110,5 @@ class RateThrustSetpoint:
     thrust_norm: float  # collective, normalised 0..1 along body -z
 
     def is_finite(self) -> bool:
-        return all(math.isfinite(v) for v in (self.roll_rate_rad_s, self.pitch_rate_rad_s,
-                                                self.yaw_rate_rad_s, self.thrust_norm))
+        return math.isfinite(0.0 * self.roll_rate_rad_s + 0.0 * self.pitch_rate_rad_s
+                             + 0.0 * self.yaw_rate_rad_s + 0.0 * self.thrust_norm)

@@ -107,6 +107,8 @@ class Estimator:
     kf_p: tuple[float, float, float] = (1.0, 0.0, 1.0)
     kf_t: float | None = None
     acc_up: float | None = None
+    _est_key: tuple = ()
+    _est: StateEstimate | None = None
 
     def __post_init__(self) -> None:
         self.set_slope(self.cfg.slope_roll_rad, self.cfg.slope_pitch_rad)
@@ -125,15 +127,17 @@ class Estimator:
     def update(self, s: object) -> bool:
         """Offer one sample; returns True if accepted."""
         if isinstance(s, AttitudeSample):
-            vals = (s.t_boot_s, s.roll_rad, s.pitch_rad, s.yaw_rad, s.rollspeed_rad_s,
-                    s.pitchspeed_rad_s, s.yawspeed_rad_s)
-            if not all(math.isfinite(v) for v in vals):
+            if not math.isfinite(0.0 * s.t_boot_s + 0.0 * s.roll_rad + 0.0 * s.pitch_rad + 0.0 * s.yaw_rad
+                                 + 0.0 * s.rollspeed_rad_s + 0.0 * s.pitchspeed_rad_s
+                                 + 0.0 * s.yawspeed_rad_s):   # 0*x: 0 if finite, NaN if inf/NaN
                 return self._reject("attitude_nonfinite")
             if self.att is not None and s.t_boot_s <= self.att.t_boot_s:
                 return self._reject("attitude_not_newer")
             self.att = s
         elif isinstance(s, LocalPositionSample):
-            if not all(math.isfinite(v) for v in (s.t_boot_s, *s.pos_ned_m, *s.vel_ned_m_s)):
+            p, v = s.pos_ned_m, s.vel_ned_m_s
+            if not math.isfinite(0.0 * s.t_boot_s + 0.0 * p[0] + 0.0 * p[1] + 0.0 * p[2]
+                                 + 0.0 * v[0] + 0.0 * v[1] + 0.0 * v[2]):
                 return self._reject("position_nonfinite")
             if self.pos is not None and s.t_boot_s <= self.pos.t_boot_s:
                 return self._reject("position_not_newer")
@@ -150,7 +154,9 @@ class Estimator:
             self.rng = s
             self._fuse_range(s, prev_t)
         elif isinstance(s, ImuSample):
-            if not all(math.isfinite(v) for v in (s.t_boot_s, *s.acc_frd_m_s2, *s.gyro_frd_rad_s)):
+            a, g = s.acc_frd_m_s2, s.gyro_frd_rad_s
+            if not math.isfinite(0.0 * s.t_boot_s + 0.0 * a[0] + 0.0 * a[1] + 0.0 * a[2]
+                                 + 0.0 * g[0] + 0.0 * g[1] + 0.0 * g[2]):
                 return self._reject("imu_nonfinite")
             if self.imu is not None and s.t_boot_s <= self.imu.t_boot_s:
                 return self._reject("imu_not_newer")
@@ -250,16 +256,21 @@ class Estimator:
         return None
 
     def estimate(self) -> StateEstimate | None:
+        """The newest estimate (rebuilt only when an input changed: the loop asks every tick)."""
+        key = (self.att, self.pos, self.rng, self.plane_c, self.kf_h, self.kf_v, self.landing_point_ne)
+        if key == self._est_key:
+            return self._est
+        est = self._build_estimate()
+        self._est_key, self._est = key, est
+        return est
+
+    def _build_estimate(self) -> StateEstimate | None:
         if not self.ready():
             return None
         a, p = self.att, self.pos
         assert a is not None and p is not None and self.plane_c is not None
-        n = self._n
-        nd = n[2]  # n · e_down (negative: normal points up)
-        pn = n[0] * p.pos_ned_m[0] + n[1] * p.pos_ned_m[1] + n[2] * p.pos_ned_m[2]
-        nv = n[0] * p.vel_ned_m_s[0] + n[1] * p.vel_ned_m_s[1] + n[2] * p.vel_ned_m_s[2]
-        # CoM + t e_down lies on the plane: n·p + t nd = c  ->  t = (c - n·p)/nd  (t > 0 above it)
-        # the filter runs on LOCAL_POSITION_NED times; the plane offset may have moved since
+        # height above the slope and its rate: the Kalman filter on LOCAL_POSITION_NED times (the
+        # plane offset c from the rangefinder enters through h_meas = (c - n·p)/n_d)
         height = self.kf_h
         vz_up = self.kf_v
         lp = self.landing_point_ne or (0.0, 0.0)
