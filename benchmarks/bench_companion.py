@@ -10,11 +10,14 @@
   SCHED_FIFO; needs root or CAP_SYS_NICE, else a warning and normal priority — the figure
   ``loop_realtime_priority`` says which was in force). ``normal_prio_*``: the pymavlink figures at
   normal priority, for comparison (what a loaded companion computer does to an unprivileged loop).
+  ``*machine_stalls_gt4ms`` / ``*machine_stall_max_ms``: gaps seen meanwhile by benchmarks/stall_probe.py
+  (a FIFO process that only sleeps); ``*loop_missed_in_machine_stalls``: missed ticks inside one.
 """
 
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import pathlib
 import statistics
@@ -60,6 +63,18 @@ async def _realtime(backend: str, port: int, hover_s: float, prio: int) -> dict[
         return orig_tick(t_ns)
 
     mission._tick = tick
+    missed_at: list[int] = []
+    orig_timing = mission._on_timing
+
+    seen = [0]
+
+    def on_timing(deadline: int, start: int, end: int, missed: int) -> None:   # when ticks were missed
+        if missed > seen[0]:
+            missed_at.extend([end] * (missed - seen[0]))
+            seen[0] = missed
+        orig_timing(deadline, start, end, missed)
+
+    mission._on_timing = on_timing
     try:
         res = await mission.run(takeover=True)
     finally:
@@ -69,7 +84,7 @@ async def _realtime(backend: str, port: int, hover_s: float, prio: int) -> dict[
     return {"ok": float(res.ok), "jitter_p99_ms": float(np.percentile(late, 99) / 1e6),
             "missed": float(res.loop.missed), "tick_p99_us": float(np.percentile(dur, 99) / 1e3),
             "tick_median_us": float(np.median(dur) / 1e3), "ticks": float(res.loop.ticks),
-            "prio": float(max(in_force["prio"], 0)), "reason": res.reason}
+            "prio": float(max(in_force["prio"], 0)), "reason": res.reason, "missed_at": missed_at}
 
 
 def _with_sitl(backend: str, instance: int, hover_s: float, prio: int = 0) -> dict[str, float]:
@@ -78,12 +93,32 @@ def _with_sitl(backend: str, instance: int, hover_s: float, prio: int = 0) -> di
          "--instance", str(instance), "--no-gcs", "--duration", str(hover_s + 40),
          "--params", str(ROOT / "firmware_params" / "slope_lander_all.params")],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    # the stall probe runs beside the loop: a missed tick within 5 ms after a probe gap longer than
+    # one period is the machine's (neither process ran), not the loop's
+    probe = subprocess.Popen([sys.executable, str(ROOT / "benchmarks" / "stall_probe.py"), "--seconds",
+                              str(hover_s + 30), "--gap-ms", "4", "--prio", str(max(prio, 0))],
+                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
         time.sleep(1.0)
-        return asyncio.run(_realtime(backend, 14540 + instance, hover_s, prio))
+        r = asyncio.run(_realtime(backend, 14540 + instance, hover_s, prio))
     finally:
         sitl.terminate()
         sitl.wait(timeout=10)
+    probe.terminate()
+    out = probe.communicate(timeout=10)[0]
+    gaps: list = []
+    try:
+        gaps = json.loads(out.strip().splitlines()[-1])["gap_list"] if out.strip() else []
+    except (ValueError, KeyError, IndexError):
+        gaps = []
+    missed_at = r.pop("missed_at")
+    # a tick that ended at t missed a deadline in (t - 8 ms, t]: the machine's if a probe gap overlaps it
+    explained = sum(1 for t in missed_at
+                    if any(g_end - g_len <= t and g_end >= t - 8_000_000 for g_end, g_len in gaps))
+    r["missed_in_machine_stalls"] = float(explained)
+    r["machine_stalls"] = float(len(gaps))
+    r["machine_stall_max_ms"] = max((g[1] / 1e6 for g in gaps), default=0.0)
+    return r
 
 
 def run() -> dict[str, float]:
@@ -101,6 +136,9 @@ def run() -> dict[str, float]:
         out[f"{prefix}tick_median_us"] = r["tick_median_us"]
         out[f"{prefix}loop_ticks"] = r["ticks"]
         out[f"{prefix}landed"] = r["ok"]
+        out[f"{prefix}loop_missed_in_machine_stalls"] = r["missed_in_machine_stalls"]
+        out[f"{prefix}machine_stalls_gt4ms"] = r["machine_stalls"]
+        out[f"{prefix}machine_stall_max_ms"] = r["machine_stall_max_ms"]
         if prefix == "":
             out["loop_realtime_priority"] = r["prio"]
     return out
