@@ -384,8 +384,10 @@ class Mission:
             st = self.link.status
             if st is not None and not st.armed:
                 return
-            if self._loop_fault is not None:
-                raise FailsafeError(self._loop_fault)
+            if self.stop.is_set():
+                # on the ground there is nothing to hand over: stop, PX4's land detector disarms
+                raise FailsafeError("user abort (Ctrl-C) after touchdown: disarm left to PX4's land detector")
+            self._raise_if_failed()          # loop fault, link loss (no HEARTBEAT)
             await self._sleep(0.05)
         log.warning("no auto-disarm after %.1f s: disarming explicitly", self.cfg.mission.disarm_timeout_s)
         self._set_state("explicit_disarm")

@@ -154,6 +154,25 @@ def test_failsafe_user_abort_first_ctrl_c_hands_over_to_hold():
     assert run.sim.plant.state.pos_ned_m[2] < -0.3
 
 
+def test_ctrl_c_after_touchdown_stops_at_once_and_px4_disarms_on_the_ground():
+    seen = {}
+
+    def ctrl_c(run):
+        if run.mission.state == "touchdown" and "t" not in seen:
+            seen["t"] = run.sim_ns * 1e-9
+            run.mission.stop.set()
+    run, res = _run(on_step=ctrl_c)
+    assert "t" in seen
+    assert not res.mission.ok and res.mission.reason.startswith("user abort (Ctrl-C) after touchdown")
+    assert run.mission.state == "touchdown"          # nothing sent: no hand-over on the ground
+    # the mission stopped within a poll (50 ms), not after the 6 s disarm wait
+    assert run.sim_ns * 1e-9 - seen["t"] < 1.0
+    run.sim.run_until(run.sim.t_s + 15.0)           # no setpoints: offboard loss, then the land detector
+    truth = run.sim.result()
+    assert not run.sim.commander.armed
+    assert truth["landed_ok"] and not truth["tipped"], truth
+
+
 def test_full_mission_from_the_ground_takeoff_reposition_land_disarm():
     run, res = _run(opts=DemoOptions(start="ground", max_sim_s=60.0))
     assert res.mission.ok, res.mission.reason
