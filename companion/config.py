@@ -277,26 +277,34 @@ def from_dict(cls: type, data: dict[str, Any], prefix: str = "", base: Any = Non
 
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> AppConfig:
     """Read a TOML file (or the defaults) and apply ``section.key=value`` overrides."""
-    data: dict[str, Any] = {}
-    if path is not None:
-        p = Path(path)
-        try:
-            data = tomllib.loads(p.read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"config file {p} not found") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"config file {p}: {exc}") from None
-        except UnicodeDecodeError:
-            raise ConfigError(f"config file {p}: not UTF-8 text") from None
+    data: dict[str, Any] = read_toml_file(path) if path is not None else {}
     for key, value in (overrides or {}).items():
-        node = data
-        parts = key.split(".")
-        for part in parts[:-1]:
-            node = node.setdefault(part, {})
-            if not isinstance(node, dict):
-                raise ConfigError(f"override {key}: {part} is not a table")
-        node[parts[-1]] = value
+        set_dotted(data, key, value)
     return from_dict(AppConfig, data)
+
+
+def read_toml_file(path: str | Path) -> dict[str, Any]:
+    """A TOML file as a dict; ConfigError (one line, naming the file) if it cannot be read."""
+    p = Path(path)
+    try:
+        return tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file {p} not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {p}: {exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"config file {p}: not UTF-8 text") from None
+
+
+def set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
+    """``data["a"]["b"] = value`` for ``key = "a.b"``, creating tables on the way."""
+    node = data
+    parts = key.split(".")
+    for part in parts[:-1]:
+        node = node.setdefault(part, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"override {key}: {part} is not a table")
+    node[parts[-1]] = value
 
 
 def parse_override(text: str) -> tuple[str, Any]:

@@ -97,29 +97,12 @@ class FlightCore:
             self.phase = Phase.HOLD
         elif name == "plan":
             # snapshot the filters now for a landing that starts lead_s later; the solve runs in
-            # compute_plan (a worker thread in real time), "land" installs it at a tick boundary
-            est = self.estimator.estimate()
-            if est is None:
-                raise RuntimeError("plan requested before the first estimate")
-            lead = float(args.get("lead_s", 0.0))
-            try:
-                self.plan_request = self.controller.plan_request(est, t_s + lead)
-            except (ValueError, ArithmeticError) as exc:
-                self.plan_request = None
-                self._plan_failed(exc)
-                return
-            self.planned = None
+            # compute_plan (or the mission's plan worker), "land" installs it at a tick boundary
+            self._request_plan(name, t_s + float(args.get("lead_s", 0.0)))
         elif name == "land":
-            if self.plan_request is None:
-                # no "plan" before (older logs, direct use): plan from here, t0 = now
-                est = self.estimator.estimate()
-                if est is None:
-                    raise RuntimeError("land requested before the first estimate")
-                try:
-                    self.plan_request = self.controller.plan_request(est, t_s)
-                except (ValueError, ArithmeticError) as exc:
-                    self._plan_failed(exc)
-                    return
+            # no "plan" before (older logs, direct use): plan from here, t0 = now
+            if self.plan_request is None and not self._request_plan(name, t_s):
+                return
             try:
                 plan = self.compute_plan()
             except (ValueError, ArithmeticError) as exc:   # PlanError is a ValueError
@@ -143,6 +126,20 @@ class FlightCore:
             self.phase = Phase.ABORTED
         else:
             raise ValueError(f"unknown core command {name!r}")
+
+    def _request_plan(self, what: str, t0_s: float) -> bool:
+        """Snapshot the filters for a landing at ``t0_s`` (False: the plan failed, core aborted)."""
+        est = self.estimator.estimate()
+        if est is None:
+            raise RuntimeError(f"{what} requested before the first estimate")
+        self.planned = None
+        try:
+            self.plan_request = self.controller.plan_request(est, t0_s)
+        except (ValueError, ArithmeticError) as exc:
+            self.plan_request = None
+            self._plan_failed(exc)
+            return False
+        return True
 
     def compute_plan(self) -> Any:
         """Solve the pending ``plan`` request (heavy, writes nothing the tick reads: a worker thread

@@ -7,13 +7,11 @@ tick (deadline, start, end) is handed to ``on_timing`` for the recorder and the 
 
 from __future__ import annotations
 
-import asyncio
 import enum
 from array import array
 import gc
 import logging
 import os
-from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
 

@@ -15,6 +15,7 @@ import enum
 import json
 import logging
 import math
+import sys
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,7 +23,7 @@ from companion.clock import Clock
 from companion.config import AppConfig, to_dict
 from companion.core import FlightCore, Phase, TickResult
 from companion.errors import CommandRejected, FailsafeError, LinkError, LinkTimeout
-from companion.link.base import (PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_AUTO_TAKEOFF, PX4_MAIN_AUTO,
+from companion.link.base import (PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_MAIN_AUTO,
                                  PX4_MAIN_OFFBOARD, AutopilotLink)
 from companion.loop import LoopStats, prepare_runtime, run_fixed_rate
 from companion.planning import PlanWorker, PlanWorkerError
@@ -43,7 +44,6 @@ def _resolve(fut: asyncio.Future[None]) -> None:
 
 async def _in_thread(fn: Any) -> Any:
     """Run ``fn`` in a worker thread with a short GIL switch interval (restored afterwards)."""
-    import sys
     old = sys.getswitchinterval()
     sys.setswitchinterval(min(old, PLAN_SWITCH_INTERVAL_S))
     try:
@@ -327,9 +327,11 @@ class Mission:
         """Plan the landing off the control tick and install it at t0.
 
         ``plan`` snapshots the filters for t0 = now + lead_s; the solve (tens of ms in lateral mode)
-        runs in a worker thread in real time, so no tick waits for it, and in the calling task in
-        lockstep (simulated time stands still meanwhile). ``land`` installs the plan once the clock
-        reaches t0. A solve that finishes after t0 is re-requested (up to twice), then done inline.
+        runs in the plan worker process (or a thread, ``mission.plan_worker``) in real time, so no
+        tick waits for it, and in the calling task in lockstep (simulated time stands still
+        meanwhile). ``land`` installs the plan just after the first tick at or after t0. A solve
+        that finishes after t0 is re-requested once with the same lead, then once with lead 0 (the
+        plan then starts late, by the solve's time).
         """
         period_s = self.cfg.loop.period_ns * 1e-9
         for attempt in range(3):

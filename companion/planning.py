@@ -39,9 +39,13 @@ class PlanWorkerError(RuntimeError):
     """The worker process could not deliver a plan (not a planning failure)."""
 
 
-def _write_frame(out: BinaryIO, obj: Any) -> None:
+def _frame(obj: Any) -> bytes:
     data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
-    out.write(_LEN.pack(len(data)) + data)
+    return _LEN.pack(len(data)) + data
+
+
+def _write_frame(out: BinaryIO, obj: Any) -> None:
+    out.write(_frame(obj))
     out.flush()
 
 
@@ -119,8 +123,7 @@ class PlanWorker:
 
     async def _send(self, obj: Any) -> None:
         assert self._proc is not None and self._proc.stdin is not None
-        data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
-        self._proc.stdin.write(_LEN.pack(len(data)) + data)
+        self._proc.stdin.write(_frame(obj))
         await self._proc.stdin.drain()
 
     async def _recv(self) -> Any:
@@ -130,10 +133,6 @@ class PlanWorker:
         if n > MAX_FRAME:
             raise PlanWorkerError(f"plan worker: frame of {n} bytes")
         return pickle.loads(await self._proc.stdout.readexactly(n))
-
-    @property
-    def ready(self) -> bool:
-        return self._ready is not None and self._ready.done() and self._ready.exception() is None
 
     async def solve(self, req: Any) -> Any:
         from companion.controller.config import PlanError   # noqa: PLC0415

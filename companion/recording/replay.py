@@ -26,7 +26,6 @@ import math
 import struct
 import sys
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
@@ -706,17 +705,6 @@ def read_log(path: str | Path, *, keep_topics: Iterable[str] | None = None,
 
 
 # ============================================================================ config
-def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
-    node = data
-    parts = key.split(".")
-    for part in parts[:-1]:
-        nxt = node.setdefault(part, {})
-        if not isinstance(nxt, dict):
-            raise ConfigError(f"override {key}: {part} is not a table")
-        node = nxt
-    node[parts[-1]] = value
-
-
 def _merge(dst: dict[str, Any], src: dict[str, Any]) -> None:
     for k, v in src.items():
         if isinstance(v, dict) and isinstance(dst.get(k), dict):
@@ -742,7 +730,7 @@ def build_config(run: RecordedRun, overrides: dict[str, Any] | None = None,
     with just ``[controller]`` changes is a what-if), then the dotted ``overrides``. The special
     override ``rc_enabled`` (true/false) switches the robust compensator.
     """
-    from companion.config import AppConfig, from_dict, to_dict
+    from companion.config import AppConfig, from_dict, read_toml_file, set_dotted, to_dict
     meta = run.metadata.get("config_json")
     if meta is not None and "config" in meta:
         try:
@@ -756,15 +744,7 @@ def build_config(run: RecordedRun, overrides: dict[str, Any] | None = None,
                           "(not recorded by companion fly/demo?); pass --config FILE")
     data = copy.deepcopy(base)
     if config_file is not None:
-        cp = Path(config_file)
-        try:
-            _merge(data, tomllib.loads(cp.read_text()))
-        except FileNotFoundError:
-            raise ConfigError(f"config file {cp} not found") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"config file {cp}: {exc}") from None
-        except UnicodeDecodeError:
-            raise ConfigError(f"config file {cp}: not UTF-8 text") from None
+        _merge(data, read_toml_file(config_file))
     ov = dict(overrides or {})
     rec_rc = run.rc_enabled
     rc = True if rec_rc is None else rec_rc
@@ -779,7 +759,7 @@ def build_config(run: RecordedRun, overrides: dict[str, Any] | None = None,
             changed.append("rc_enabled")
         rc = v
     for k, v in ov.items():
-        _set_dotted(data, k, v)
+        set_dotted(data, k, v)
     cfg = from_dict(AppConfig, data)
     try:
         base_flat = _flat(to_dict(from_dict(AppConfig, base))) if base else {}

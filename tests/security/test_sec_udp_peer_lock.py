@@ -81,6 +81,15 @@ async def _settle(s: float = 0.15) -> None:
     await asyncio.sleep(s)
 
 
+def _run(scenario, *peers: Peer) -> None:
+    """Run the async ``scenario``; the peers' sockets are closed whatever happens."""
+    try:
+        asyncio.run(scenario())
+    finally:
+        for p in peers:
+            p.close()
+
+
 def _valid_from(frames: list[bytes], sysid: int, compid: int) -> list[bytes]:
     """The frames (one per datagram) that are validly signed by ``KEY`` as sysid/compid."""
     rx = SigningState(KEY, 9, require=True)
@@ -129,11 +138,7 @@ def test_locks_to_the_first_validly_signed_sender_and_drops_everyone_else():
         finally:
             await link.close()
 
-    try:
-        asyncio.run(scenario())
-    finally:
-        for p in (autopilot, intruder, unsigned):
-            p.close()
+    _run(scenario, autopilot, intruder, unsigned)
 
 
 @pytest.mark.parametrize("first", ["wrong_key", "own_identity", "bad_signature"])
@@ -168,11 +173,7 @@ def test_frames_that_prove_nothing_do_not_win_the_lock(first):
         finally:
             await link.close()
 
-    try:
-        asyncio.run(scenario())
-    finally:
-        autopilot.close()
-        other.close()
+    _run(scenario, autopilot, other)
 
 
 def test_optional_signing_learns_the_first_sender_then_moves_to_the_signed_one():
@@ -199,11 +200,7 @@ def test_optional_signing_learns_the_first_sender_then_moves_to_the_signed_one()
         finally:
             await link.close()
 
-    try:
-        asyncio.run(scenario())
-    finally:
-        autopilot.close()
-        early.close()
+    _run(scenario, autopilot, early)
 
 
 def test_without_signing_there_is_no_lock():
@@ -224,11 +221,7 @@ def test_without_signing_there_is_no_lock():
         finally:
             await link.close()
 
-    try:
-        asyncio.run(scenario())
-    finally:
-        autopilot.close()
-        other.close()
+    _run(scenario, autopilot, other)
 
 
 def test_transport_lock_is_one_shot_and_counts_foreign_datagrams():
