@@ -195,6 +195,14 @@ async def _fly(args: argparse.Namespace) -> int:
     return EXIT_FAILSAFE
 
 
+def _print_rows_json(rows: list) -> None:
+    """``--json``: the first variant's figures, the RC-off variant (``--compare``) under ``no_rc``."""
+    out = dict(rows[0][1])
+    if len(rows) > 1:
+        out["no_rc"] = rows[1][1]
+    print(json.dumps(_json_safe(out)))
+
+
 def _open_live(args: argparse.Namespace) -> Any:
     """The ``--foxglove`` live view (a running server), or None. LiveViewError: one-line reason."""
     spec = getattr(args, "foxglove", None)
@@ -334,10 +342,7 @@ def _demo_variants(args: argparse.Namespace, cfg, variants, live: Any) -> int:
     if args.log:
         print(f"log: {args.log}")
     if args.json:
-        out = dict(rows[0][1])
-        if len(rows) > 1:
-            out["no_rc"] = rows[1][1]
-        print(json.dumps(_json_safe(out)))
+        _print_rows_json(rows)
     return EXIT_OK if all_ok else EXIT_FAILSAFE
 
 
@@ -400,10 +405,7 @@ def _demo_seeds(args: argparse.Namespace, cfg, variants) -> int:
             if a.get(k) and b.get(k):
                 print(f"{label}: RC off / RC on = {b[k] / a[k]:.1f}x")
     if args.json:
-        out = dict(rows[0][1])
-        if len(rows) > 1:
-            out["no_rc"] = rows[1][1]
-        print(json.dumps(_json_safe(out)))
+        _print_rows_json(rows)
     return EXIT_OK
 
 
