@@ -300,9 +300,16 @@ def _simulate(disc: CoupledDiscretisation, g_arr: np.ndarray, axis: str, other: 
     return x, b, off
 
 
-def _linear_responses(disc: CoupledDiscretisation, b: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Responses of (p, v, angle, rate) on ``k = 0..N`` to input histories ``u`` (m, N), zero start,
-    couplings ``b`` (N,) frozen (the Gauss-Newton linearisation of :func:`_simulate`)."""
+def _attitude_responses(disc: CoupledDiscretisation, u: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The coupling-free part of :func:`_linear_responses` (the same for every Gauss-Newton iteration).
+
+    Returns
+    -------
+    ang, rate : (m, N + 1) ndarray
+        Responses of angle and rate on ``k = 0..N`` to the input histories ``u`` (m, N), zero start.
+    e_p, e_v : (m, N) ndarray
+        ``(p, v)`` increments per unit coupling ``b``.
+    """
     a0, a1, b1 = disc.ad0, disc.ad1, disc.bd1
     a23, a33 = float(a0[2, 3]), float(a0[3, 3])
     b2, b3 = float(disc.bd0[2]), float(disc.bd0[3])
@@ -310,8 +317,24 @@ def _linear_responses(disc: CoupledDiscretisation, b: np.ndarray, u: np.ndarray)
     z = np.zeros((m, 1))
     rate = np.concatenate([z, scipy.signal.lfilter([b3], [1.0, -a33], u, axis=1)], axis=1)
     ang = np.concatenate([z, np.cumsum(a23 * rate[:, :n] + b2 * u, axis=1)], axis=1)
-    inc_p = b * (a1[0, 2] * ang[:, :n] + a1[0, 3] * rate[:, :n] + b1[0] * u)
-    inc_v = b * (a1[1, 2] * ang[:, :n] + a1[1, 3] * rate[:, :n] + b1[1] * u)
+    e_p = a1[0, 2] * ang[:, :n] + a1[0, 3] * rate[:, :n] + b1[0] * u
+    e_v = a1[1, 2] * ang[:, :n] + a1[1, 3] * rate[:, :n] + b1[1] * u
+    return ang, rate, e_p, e_v
+
+
+def _linear_responses(disc: CoupledDiscretisation, b: np.ndarray, u: np.ndarray,
+                      att: tuple[np.ndarray, ...] | None = None) -> tuple[np.ndarray, ...]:
+    """Responses of (p, v, angle, rate) on ``k = 0..N`` to input histories ``u`` (m, N), zero start,
+    couplings ``b`` (N,) frozen (the Gauss-Newton linearisation of :func:`_simulate`).
+
+    ``att`` is :func:`_attitude_responses` of ``u`` if already computed (it does not depend on ``b``).
+    """
+    ang, rate, e_p, e_v = _attitude_responses(disc, u) if att is None else att
+    a0 = disc.ad0
+    m, n = u.shape
+    z = np.zeros((m, 1))
+    inc_p = b * e_p
+    inc_v = b * e_v
     m12, m22 = float(a0[0, 1]), float(a0[1, 1])
     v = np.concatenate([z, scipy.signal.lfilter([1.0], [1.0, -m22], inc_v, axis=1)], axis=1)
     p = np.concatenate([z, np.cumsum(m12 * v[:, :n] + inc_p, axis=1)], axis=1)
@@ -380,7 +403,10 @@ def plan_axis(axis: str, disc: CoupledDiscretisation, g_arr: np.ndarray, other: 
         d2_free = np.diff(free, n=2, axis=1)
         hs = hs + jerk_weight_s2 * (d2_free @ d2_free.T) / dt ** 3
     w_p = float(excursion_weight) * dt
-    sel = slice(k_start, n + 1)
+    # the free hats are 0 before k_start, so are their responses: they are computed on k_start..N only
+    free_w = free[:, k_start:]
+    att = _attitude_responses(disc, free_w)
+    i_tf, i_tm = n - k_start, k_match - k_start   # tf, tm in the window
     c = np.zeros(n_seg - 1)
     resid = np.zeros(5)
     for it in range(iterations + 1):
@@ -390,15 +416,14 @@ def plan_axis(axis: str, disc: CoupledDiscretisation, g_arr: np.ndarray, other: 
                           x[k_match, 3], u[k_match] if k_match < n else 0.0])
         if it == iterations or float(np.max(np.abs(resid[:4]))) < 1e-10:
             break
-        rp, rv, ra, rr = _linear_responses(disc, b, free)
-        amat = np.vstack([rp[:, n], rv[:, n], ra[:, k_match], rr[:, k_match]])
+        rp, rv, ra, rr = _linear_responses(disc, b[k_start:], free_w, att)
+        amat = np.vstack([rp[:, i_tf], rv[:, i_tf], ra[:, i_tm], rr[:, i_tm]])
         res4 = resid[:4]
         scale = 1.0 / np.maximum(np.abs(amat).max(axis=1), 1e-12)
         amat = amat * scale[:, None]
         res4 = res4 * scale
-        rps = rp[:, sel]
-        hmat = hs + w_p * (rps @ rps.T)
-        grad = (d_free @ (np.diff(u))) / dt + w_p * (rps @ (x[sel, 0] - p_target))
+        hmat = hs + w_p * (rp @ rp.T)
+        grad = (d_free @ (np.diff(u))) / dt + w_p * (rp @ (x[k_start:, 0] - p_target))
         if d2_free is not None:
             grad = grad + jerk_weight_s2 * (d2_free @ np.diff(u, n=2)) / dt ** 3
         m = hmat.shape[0]

@@ -41,6 +41,9 @@ already anticipate the coming transition. :meth:`LqtPlan.index` is
 
 Speed: for the 2-state, 1-input, 1-output channels the recursion runs in plain Python floats
 (about 1 us per step); other shapes use a numpy loop (same algorithm, used as the test oracle).
+:func:`sweep_ltv` does the same for 2 states and 1 input; :func:`sweep_ltv_batch` regroups the
+affine tracking recursion as a plain LQR step on ``(x, 1, u)`` (6 batched numpy calls per step
+instead of about 30; the ``(P, beta)`` loop stays as its oracle).
 """
 
 from __future__ import annotations
@@ -359,9 +362,65 @@ def predict_outputs(plan: LqtPlan, dm: DiscreteModel, x0: np.ndarray, t_s: float
 
 
 # --------------------------------------------------------------------------- time-varying models
+def _sweep_ltv_2x1(ad_seq: np.ndarray, bd_seq: np.ndarray, q_seq: np.ndarray, r0: float, s: np.ndarray,
+                   x_ref: np.ndarray, u_ref: np.ndarray, c_seq: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Plain-float recursion of :func:`sweep_ltv` for ``n = 2``, ``p = 1`` (same algebra as its numpy loop).
+
+    ``P`` is carried as ``p11, p12, p22`` (the weights are symmetric; an asymmetric ``S`` or ``Q_k``
+    would enter ``P`` through its symmetric part, ``S xr_N`` and ``Q_k xr_k`` through the full matrix).
+    """
+    n_steps = ad_seq.shape[0]
+    a_rows = ad_seq.reshape(n_steps, 4).tolist()
+    b_rows = bd_seq.reshape(n_steps, 2).tolist()
+    q_rows = q_seq.reshape(n_steps, 4).tolist()
+    x_rows = x_ref.tolist()
+    u_vals = u_ref[:, 0].tolist()
+    c_rows = c_seq.tolist()
+    (s11, s12), (s21, s22) = s.tolist()
+    p11, p12, p22 = s11, 0.5 * (s12 + s21), s22
+    xn1, xn2 = x_rows[n_steps]
+    be1, be2 = s11 * xn1 + s12 * xn2, s21 * xn1 + s22 * xn2
+    k1s = [0.0] * n_steps
+    k2s = [0.0] * n_steps
+    ffs = [0.0] * n_steps
+    for k in range(n_steps - 1, -1, -1):
+        a11, a12, a21, a22 = a_rows[k]
+        b1, b2 = b_rows[k]
+        c1, c2 = c_rows[k]
+        g1 = p11 * b1 + p12 * b2                    # P b
+        g2 = p12 * b1 + p22 * b2
+        inv_m = 1.0 / (r0 + b1 * g1 + b2 * g2)
+        k1 = (g1 * a11 + g2 * a21) * inv_m          # K = (P b)' A / M
+        k2 = (g1 * a12 + g2 * a22) * inv_m
+        w1 = be1 - p11 * c1 - p12 * c2              # beta - P c
+        w2 = be2 - p12 * c1 - p22 * c2
+        fk = (r0 * u_vals[k] + b1 * w1 + b2 * w2) * inv_m
+        k1s[k] = k1
+        k2s[k] = k2
+        ffs[k] = fk
+        v1 = w1 - g1 * fk                           # beta - P (b f + c)
+        v2 = w2 - g2 * fk
+        q11, q12, q21, q22 = q_rows[k]
+        x1, x2 = x_rows[k]
+        be1 = q11 * x1 + q12 * x2 + a11 * v1 + a21 * v2
+        be2 = q21 * x1 + q22 * x2 + a12 * v1 + a22 * v2
+        w11 = p11 * a11 + p12 * a21 - g1 * k1       # P A - (P b) K
+        w12 = p11 * a12 + p12 * a22 - g1 * k2
+        w21 = p12 * a11 + p22 * a21 - g2 * k1
+        w22 = p12 * a12 + p22 * a22 - g2 * k2
+        p11 = q11 + a11 * w11 + a21 * w21
+        p12 = 0.5 * (q12 + q21 + a11 * w12 + a21 * w22 + a12 * w11 + a22 * w21)
+        p22 = q22 + a12 * w12 + a22 * w22
+    gains = np.empty((n_steps, 1, 2))
+    gains[:, 0, 0] = k1s
+    gains[:, 0, 1] = k2s
+    return gains, np.array(ffs).reshape(n_steps, 1), np.array([[p11, p12], [p12, p22]])
+
+
 def sweep_ltv(ad_seq: np.ndarray, bd_seq: np.ndarray, q_seq: np.ndarray, r: np.ndarray, s: np.ndarray,
-              x_ref: np.ndarray, u_ref: np.ndarray, c_seq: np.ndarray | None = None
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+              x_ref: np.ndarray, u_ref: np.ndarray, c_seq: np.ndarray | None = None, *,
+              force_numpy: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Finite-horizon LQ tracking for a time-varying affine model with a state *and* input reference.
 
     Minimises ``1/2 (x_N - xr_N)' S (x_N - xr_N) + 1/2 sum_k [(x_k - xr_k)' Q_k (x_k - xr_k)
@@ -387,6 +446,9 @@ def sweep_ltv(ad_seq: np.ndarray, bd_seq: np.ndarray, q_seq: np.ndarray, r: np.n
     u_ref : (N, p) ndarray
     c_seq : (N, n) ndarray, optional
         Affine term (zeros if None).
+    force_numpy : bool
+        Use the numpy loop even for ``n = 2``, ``p = 1`` (which otherwise runs in plain Python floats,
+        about 1 us per step; the numpy loop is the test oracle).
 
     Returns
     -------
@@ -416,6 +478,8 @@ def sweep_ltv(ad_seq: np.ndarray, bd_seq: np.ndarray, q_seq: np.ndarray, r: np.n
                          ("c_seq", c_seq, (n_steps, n))):
         if arr.shape != shp:
             raise DimensionError(f"lqt.{nm}: expected shape {shp} instead of {arr.shape}")
+    if n == 2 and p_in == 1 and not force_numpy:
+        return _sweep_ltv_2x1(ad_seq, bd_seq, q_seq, float(r[0, 0]), s, x_ref, u_ref, c_seq)
     gains = np.empty((n_steps, p_in, n))
     ff = np.empty((n_steps, p_in))
     pm = s.copy()
@@ -454,40 +518,23 @@ def sweep_ltv(ad_seq: np.ndarray, bd_seq: np.ndarray, q_seq: np.ndarray, r: np.n
     return gains, ff, pm
 
 
-def sweep_ltv_batch(ad_seq: np.ndarray, bd_seq: np.ndarray, q_seq: np.ndarray, r: np.ndarray, s: np.ndarray,
-                    x_ref: np.ndarray, u_ref: np.ndarray, c_seq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`sweep_ltv` for ``B`` independent single-input problems at once (same algebra, batched).
-
-    Shapes: ``ad_seq (B, N, n, n)``, ``bd_seq (B, N, n)``, ``q_seq (B, N, n, n)``, ``r (B,)``,
-    ``s (B, n, n)``, ``x_ref (B, N + 1, n)``, ``u_ref (B, N)``, ``c_seq (B, N, n)``.
-
-    Returns
-    -------
-    gains : (B, N, n) ndarray
-    ff : (B, N) ndarray
-        ``u_k = ff_k - gains_k @ x_k`` per problem.
-    """
-    ad_seq = np.asarray(ad_seq, dtype=float)
+def _sweep_ltv_batch_reference(ad_seq: np.ndarray, bd_seq: np.ndarray, q_seq: np.ndarray, r: np.ndarray,
+                               s: np.ndarray, x_ref: np.ndarray, u_ref: np.ndarray, c_seq: np.ndarray
+                               ) -> tuple[np.ndarray, np.ndarray]:
+    """Batched ``(P, beta)`` loop of :func:`sweep_ltv` (about 30 numpy calls per step; the test oracle)."""
     nb, n_steps, n, _ = ad_seq.shape
-    bd_seq = np.asarray(bd_seq, dtype=float)
-    r = np.asarray(r, dtype=float).reshape(nb)
-    for nm, arr, shp in (("bd_seq", bd_seq, (nb, n_steps, n)), ("q_seq", q_seq, (nb, n_steps, n, n)),
-                         ("s", s, (nb, n, n)), ("x_ref", x_ref, (nb, n_steps + 1, n)), ("u_ref", u_ref, (nb, n_steps)),
-                         ("c_seq", c_seq, (nb, n_steps, n))):
-        if np.shape(arr) != shp:
-            raise DimensionError(f"lqt.{nm}: expected shape {shp} instead of {np.shape(arr)}")
     gains = np.empty((nb, n_steps, n))
     ff = np.empty((nb, n_steps))
-    pm = np.array(s, dtype=float)
-    xr = np.asarray(x_ref, dtype=float)[:, :, :, None]                 # (B, N+1, n, 1)
+    pm = s.copy()
+    xr = x_ref[:, :, :, None]                                          # (B, N+1, n, 1)
     beta = pm @ xr[:, -1]                                              # (B, n, 1)
-    qx = np.asarray(q_seq, dtype=float) @ xr[:, :-1]                   # (B, N, n, 1)
+    qx = q_seq @ xr[:, :-1]                                            # (B, N, n, 1)
     bcol = bd_seq[:, :, :, None]                                       # (B, N, n, 1)
     brow = bd_seq[:, :, None, :]                                       # (B, N, 1, n)
-    ccol = np.asarray(c_seq, dtype=float)[:, :, :, None]
+    ccol = c_seq[:, :, :, None]
     ad_t = np.swapaxes(ad_seq, 2, 3)
     rr = r[:, None, None]
-    ur = np.asarray(u_ref, dtype=float)[:, :, None, None]
+    ur = u_ref[:, :, None, None]
     for k in range(n_steps - 1, -1, -1):
         a = ad_seq[:, k]
         at = ad_t[:, k]
@@ -503,6 +550,93 @@ def sweep_ltv_batch(ad_seq: np.ndarray, bd_seq: np.ndarray, q_seq: np.ndarray, r
         pm = q_seq[:, k] + at @ (pm @ a - pb @ kk)
         pm = 0.5 * (pm + np.swapaxes(pm, 1, 2))
     return gains, ff
+
+
+def _sweep_ltv_batch_augmented(ad_seq: np.ndarray, bd_seq: np.ndarray, q_seq: np.ndarray, r: np.ndarray,
+                               s: np.ndarray, x_ref: np.ndarray, u_ref: np.ndarray, c_seq: np.ndarray
+                               ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`sweep_ltv_batch` on the augmented vector ``w = (x, 1, u)`` (6 numpy calls per step).
+
+    With the constant state the affine model is linear and the tracking cost a quadratic form, so
+    (up to constants, which do not change the law) ``V_k(x) = 1/2 z' P_k z`` with ``z = (x, 1)`` and
+    ``P_k = [[P_k, -beta_k], [-beta_k', .]]``, and each step is an LQR step with a cross term::
+
+        H = F_k' P_{k+1} F_k + W_k,   F_k = [[A_k, c_k, B_k], [0, 1, 0], [0, 0, 0]],
+        W_k = [[Q_k, -Q_k xr_k, 0], [-xr_k' Q_k, 0, -R ur_k], [0, -R ur_k, R]],
+        H[u] / H[u, u] = (K_k, -ff_k, 1),   P_k = H - H[:, u] (K_k, -ff_k, 1)   (Schur complement)
+
+    which is the algebra of :func:`sweep_ltv` regrouped (``H[u, u] = M``). ``P`` is kept at size
+    ``n + 2``: its last row and column (about 0, not used) only meet the zero last row of ``F``.
+    """
+    nb, n_steps, n, _ = ad_seq.shape
+    one, iu, m = n, n + 1, n + 2
+    f = np.zeros((n_steps, nb, m, m))                                  # step-major: f[k] is contiguous
+    f[:, :, :n, :n] = ad_seq.swapaxes(0, 1)
+    f[:, :, :n, one] = c_seq.swapaxes(0, 1)
+    f[:, :, :n, iu] = bd_seq.swapaxes(0, 1)
+    f[:, :, one, one] = 1.0
+    ft = np.ascontiguousarray(f.swapaxes(2, 3))
+    qx = np.einsum("bkij,bkj->kbi", q_seq, x_ref[:, :-1])             # (N, B, n)
+    w = np.zeros((n_steps, nb, m, m))
+    w[:, :, :n, :n] = q_seq.swapaxes(0, 1)
+    w[:, :, :n, one] = w[:, :, one, :n] = -qx
+    w[:, :, one, iu] = w[:, :, iu, one] = -(r[:, None] * u_ref).T
+    w[:, :, iu, iu] = r
+    pm = np.zeros((nb, m, m))
+    pm[:, :n, :n] = s
+    pm[:, :n, one] = pm[:, one, :n] = -np.einsum("bij,bj->bi", s, x_ref[:, -1])
+    rows = np.empty((n_steps, nb, 1, m))                               # (K, -ff, 1) per step
+    t = np.empty((nb, m, m))
+    h = np.empty((nb, m, m))
+    h_u, h_col, h_uu = h[:, iu:], h[:, :, iu:], h[:, iu:, iu:]
+    for fk, ftk, wk, row in zip(f[::-1], ft[::-1], w[::-1], rows[::-1]):
+        np.matmul(pm, fk, out=t)
+        np.matmul(ftk, t, out=h)
+        np.add(h, wk, out=h)
+        np.divide(h_u, h_uu, out=row)
+        np.multiply(h_col, row, out=t)
+        np.subtract(h, t, out=pm)
+    return np.ascontiguousarray(rows[:, :, 0, :n].swapaxes(0, 1)), np.ascontiguousarray(-rows[:, :, 0, one].T)
+
+
+def sweep_ltv_batch(ad_seq: np.ndarray, bd_seq: np.ndarray, q_seq: np.ndarray, r: np.ndarray, s: np.ndarray,
+                    x_ref: np.ndarray, u_ref: np.ndarray, c_seq: np.ndarray, *,
+                    force_reference: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`sweep_ltv` for ``B`` independent single-input problems at once (same algebra, batched).
+
+    Shapes: ``ad_seq (B, N, n, n)``, ``bd_seq (B, N, n)``, ``q_seq (B, N, n, n)``, ``r (B,)``,
+    ``s (B, n, n)``, ``x_ref (B, N + 1, n)``, ``u_ref (B, N)``, ``c_seq (B, N, n)``. The weights are
+    symmetric. The recursion runs on the augmented vector ``(x, 1, u)``
+    (:func:`_sweep_ltv_batch_augmented`, a few batched products per step); ``force_reference``
+    runs the ``(P, beta)`` loop of :func:`sweep_ltv` instead (the test oracle, about 4x slower).
+
+    Returns
+    -------
+    gains : (B, N, n) ndarray
+    ff : (B, N) ndarray
+        ``u_k = ff_k - gains_k @ x_k`` per problem.
+
+    Raises
+    ------
+    DimensionError
+        Inconsistent shapes.
+    """
+    ad_seq = np.asarray(ad_seq, dtype=float)
+    nb, n_steps, n, _ = ad_seq.shape
+    bd_seq = np.asarray(bd_seq, dtype=float)
+    q_seq = np.asarray(q_seq, dtype=float)
+    r = np.asarray(r, dtype=float).reshape(nb)
+    s = np.asarray(s, dtype=float)
+    x_ref = np.asarray(x_ref, dtype=float)
+    u_ref = np.asarray(u_ref, dtype=float)
+    c_seq = np.asarray(c_seq, dtype=float)
+    for nm, arr, shp in (("bd_seq", bd_seq, (nb, n_steps, n)), ("q_seq", q_seq, (nb, n_steps, n, n)),
+                         ("s", s, (nb, n, n)), ("x_ref", x_ref, (nb, n_steps + 1, n)), ("u_ref", u_ref, (nb, n_steps)),
+                         ("c_seq", c_seq, (nb, n_steps, n))):
+        if arr.shape != shp:
+            raise DimensionError(f"lqt.{nm}: expected shape {shp} instead of {arr.shape}")
+    run = _sweep_ltv_batch_reference if force_reference else _sweep_ltv_batch_augmented
+    return run(ad_seq, bd_seq, q_seq, r, s, x_ref, u_ref, c_seq)
 
 
 def stationary_disturbance_law(ad: np.ndarray, bd: np.ndarray, e: np.ndarray, qd: np.ndarray, rd: np.ndarray
