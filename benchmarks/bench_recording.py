@@ -2,12 +2,15 @@
 
 Figures
 -------
-replay_rtf            flight seconds per wall second of ``read_log`` + ``replay`` (end to end, as
-                      ``companion replay`` does it: only the topics it reads); median of 5. The log
+replay_rtf            flight seconds per wall second of ``parallel_replay.replay_log`` (end to end,
+                      as ``companion replay`` does it: a forked process reads the log while the core
+                      replays the calls it streams; ``replay_parallel_read`` = 1 if it forked in
+                      every repeat, 0 if it fell back to one process); median of 5. The log
                       is the lockstep SITL demo with a 53 s settle (``replay_demo_log`` = 1; a 60 s
                       flight of 250 Hz ticks, ~700 telemetry samples/s, every MAVLink message) or,
                       without the demo, a synthetic 60 s flight written through Mission's logging
                       methods.
+replay_sequential_rtf the same with ``read_log`` then ``replay`` in one process (no overlap).
 replay_core_rtf       the same, ``replay`` only (reading excluded).
 replay_read_s         seconds to read the log; ``replay_flight_s``: its flight (tick) seconds.
 replay_replay_s       seconds of ``replay``: FlightCore construction + the call loop + the comparison.
@@ -187,25 +190,27 @@ def write_demo_flight(path: Path, settle_s: float = 53.0) -> bool:
 def _bare_core(run) -> float:
     """Seconds of the FlightCore alone on the recorded calls (what the replay cannot make faster)."""
     from companion.core import FlightCore
-    from companion.recording.replay import CALL_COMMAND, CALL_SAMPLE, build_config
+    from companion.recording.replay import CALL_COMMAND, CALL_SAMPLE, build_config, quiet_gc
     cfg, rc, _ = build_config(run)
     t0 = time.perf_counter()
-    core = FlightCore(cfg, rc_enabled=rc)
-    on_sample, tick, command = core.on_sample, core.tick, core.command
-    for code, t_ns, payload in run.calls:
-        if code == CALL_SAMPLE:
-            on_sample(payload, t_ns)
-        elif code == CALL_COMMAND:
-            try:
-                command(payload[0], t_ns, **payload[1])
-            except (RuntimeError, ValueError, TypeError):
-                pass
-        else:
-            tick(t_ns)
+    with quiet_gc():                        # as the replay runs it
+        core = FlightCore(cfg, rc_enabled=rc)
+        on_sample, tick, command = core.on_sample, core.tick, core.command
+        for code, t_ns, payload in run.calls:
+            if code == CALL_SAMPLE:
+                on_sample(payload, t_ns)
+            elif code == CALL_COMMAND:
+                try:
+                    command(payload[0], t_ns, **payload[1])
+                except (RuntimeError, ValueError, TypeError):
+                    pass
+            else:
+                tick(t_ns)
     return time.perf_counter() - t0
 
 
 def bench_replay(repeats: int = 5) -> dict[str, float]:
+    from companion.recording.parallel_replay import replay_log
     from companion.recording.replay import REPLAY_KEEP_TOPICS, read_log, replay
     real = _real_controller_available()
     if not real:
@@ -218,14 +223,24 @@ def bench_replay(repeats: int = 5) -> dict[str, float]:
             demo = False
         if not demo:
             write_flight(p)
-        rtf, core_rtf, read_s, replay_s, bare_s = [], [], [], [], []
+        rtf, seq_rtf, core_rtf, read_s, replay_s, bare_s, forked = [], [], [], [], [], [], []
         for _ in range(repeats):
+            # end to end, as `companion replay` does it: the log read by a forked process while
+            # the core replays (parallel_replay.replay_log)
             t0 = time.perf_counter()
-            run = read_log(p, keep_topics=REPLAY_KEEP_TOPICS)      # as `companion replay` reads it
+            _, rep = replay_log(p)
+            t1 = time.perf_counter()
+            rtf.append(rep.flight_s / (t1 - t0))
+            forked.append(float(rep.parallel_read))
+            if not rep.identical:
+                raise RuntimeError(f"replay not bit-identical (max diff {rep.max_setpoint_abs_diff})")
+            # the same, one after the other in one process (the split of the work)
+            t0 = time.perf_counter()
+            run = read_log(p, keep_topics=REPLAY_KEEP_TOPICS)
             t1 = time.perf_counter()
             rep = replay(run)
             t2 = time.perf_counter()
-            rtf.append(rep.flight_s / (t2 - t0))
+            seq_rtf.append(rep.flight_s / (t2 - t0))
             core_rtf.append(rep.flight_s / (t2 - t1))
             read_s.append(t1 - t0)
             replay_s.append(t2 - t1)
@@ -233,7 +248,8 @@ def bench_replay(repeats: int = 5) -> dict[str, float]:
                 raise RuntimeError(f"replay not bit-identical (max diff {rep.max_setpoint_abs_diff})")
             bare_s.append(_bare_core(run))
     r, c = statistics.median(read_s), statistics.median(replay_s)
-    return {"replay_rtf": statistics.median(rtf), "replay_core_rtf": statistics.median(core_rtf),
+    return {"replay_rtf": statistics.median(rtf), "replay_parallel_read": min(forked),
+            "replay_sequential_rtf": statistics.median(seq_rtf), "replay_core_rtf": statistics.median(core_rtf),
             "replay_read_s": r, "replay_replay_s": c, "replay_bare_core_s": statistics.median(bare_s),
             "replay_read_share": r / (r + c), "replay_flight_s": rep.flight_s,
             "replay_real_controller": float(real), "replay_demo_log": float(demo)}

@@ -29,8 +29,10 @@ class Phase(enum.Enum):
     ABORTED = "aborted"      # a failsafe fired: the mission hands the vehicle to PX4
 
 
-@dataclass(frozen=True)
+@dataclass
 class TickResult:
+    """What one tick produced (read-only by convention; not frozen: built every tick, see Diagnostics)."""
+
     setpoint: RateThrustSetpoint | None
     phase: Phase
     estimate: StateEstimate | None

@@ -122,9 +122,12 @@ LATERAL_AXES = AXES
 LATERAL_DIAG_FIELDS = ("pos", "vel", "dist_acc", "pos_ref", "thrust_acc")
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Diagnostics:
     """Every internal of one tick, for recording. Channel tuples are ordered (height, roll, pitch, yaw).
+
+    A per-tick record, read-only by convention: not a frozen dataclass, whose ``__init__`` (one
+    ``object.__setattr__`` per field) costs 1.7 µs against 0.4 µs here, every tick.
 
     Attributes
     ----------

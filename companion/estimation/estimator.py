@@ -27,6 +27,7 @@ kind (duplicate or late/out of order), a rangefinder sample out of its [min, max
 from __future__ import annotations
 
 import math
+import operator
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -258,7 +259,10 @@ class Estimator:
     def estimate(self) -> StateEstimate | None:
         """The newest estimate (rebuilt only when an input changed: the loop asks every tick)."""
         key = (self.att, self.pos, self.rng, self.plane_c, self.kf_h, self.kf_v, self.landing_point_ne)
-        if key == self._est_key:
+        old = self._est_key
+        # the same objects: nothing changed (identity, not ==: a new sample compared field by field
+        # costs more than the rebuild it would save)
+        if old and all(map(operator.is_, key, old)):
             return self._est
         est = self._build_estimate()
         self._est_key, self._est = key, est

@@ -18,11 +18,14 @@ from __future__ import annotations
 
 import argparse
 import bisect
+import contextlib
 import copy
 import dataclasses
+import gc
 import io
 import json
 import math
+import operator
 import struct
 import sys
 import time
@@ -49,6 +52,8 @@ REPLAY_INPUT_TOPICS = ("/core/sample", "/core/command", "/core/tick")
 #: other topics a replay reads (recorded touchdown, drop count); ``read_log(keep_topics=...)``
 REPLAY_KEEP_TOPICS = ("/estimate", "/control/diag", "/recorder/stats")
 SETPOINT_FIELDS = ("roll_rate_rad_s", "pitch_rate_rad_s", "yaw_rate_rad_s", "thrust_norm")
+_SP_VALUES = operator.attrgetter(*SETPOINT_FIELDS)     # RateThrustSetpoint -> 4 values
+_REC_VALUES = operator.itemgetter(0, 1, 2, 3)           # recorded (4 values, phase) -> 4 values
 
 _MAGIC = b"\x89MCAP0\r\n"
 _OP_HEADER, _OP_FOOTER, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x01, 0x02, 0x04, 0x05, 0x06
@@ -69,6 +74,24 @@ def _json_loads(data: bytes | str) -> Any:
         except _orjson.JSONDecodeError:
             pass
     return json.loads(data)
+
+@contextlib.contextmanager
+def quiet_gc() -> Any:
+    """No cyclic garbage collection inside (re-enabled after, as it was).
+
+    Reading and replaying a log allocates some 10^5 objects per flight minute that all stay alive to
+    the end (calls, samples, setpoints): each collection would only walk them again (a replay of a
+    60 s flight spent 10-25 % of its time there). Reference cycles made inside are freed by the
+    first collection after.
+    """
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
 
 CALL_SAMPLE, CALL_COMMAND, CALL_TICK = 0, 1, 2
 #: seconds between two progress lines of a long replay
@@ -286,6 +309,9 @@ class _Scanner:
         self._loads = _orjson.loads if _orjson is not None else json.loads
         self.indexed_chunks = 0
         self.walked_chunks = 0
+        #: called after each chunk with (run, file offset reached); it may take ``run.calls`` and
+        #: ``run.setpoints`` away (swap in empty ones): the scanner only appends to them
+        self.on_chunk: Any = None
 
     def channel(self, cid: int, topic: str, encoding: str) -> None:
         if cid in self.handlers:
@@ -537,6 +563,8 @@ class _Scanner:
         if got:
             self.n_messages += got
             self._times(t_start, t_end)
+        if self.on_chunk is not None:
+            self.on_chunk(self.run, end)
 
     def _chunk_indexed(self, buf: bytes | memoryview, index: dict[int, tuple[int, int]],
                        data: bytes) -> bool:
@@ -637,7 +665,7 @@ def _default_keep(topic: str) -> bool:
 
 
 def read_log(path: str | Path, *, keep_topics: Iterable[str] | None = None,
-             include_link: bool = False) -> RecordedRun:
+             include_link: bool = False, on_chunk: Any = None) -> RecordedRun:
     """Read a companion MCAP log, tolerating a crash-truncated tail.
 
     Parameters
@@ -648,6 +676,10 @@ def read_log(path: str | Path, *, keep_topics: Iterable[str] | None = None,
         ``/link/*``, ``/pose``, ``/tf``). The replay inputs and ``/control/setpoint`` are always read.
     include_link : bool
         Also keep the ``/link/*`` topics.
+    on_chunk : callable, optional
+        ``on_chunk(run, offset)`` after each chunk (``offset``: bytes of the file read so far); it
+        may take the calls and setpoints found so far by swapping ``run.calls`` / ``run.setpoints``
+        for empty ones (the streaming replay does).
 
     Raises
     ------
@@ -676,6 +708,7 @@ def read_log(path: str | Path, *, keep_topics: Iterable[str] | None = None,
 
     run = RecordedRun(path=p)
     sc = _Scanner(run, keep)
+    sc.on_chunk = on_chunk
     complete = False
     error: str | None = None
     try:
@@ -687,7 +720,8 @@ def read_log(path: str | Path, *, keep_topics: Iterable[str] | None = None,
         raise ReplayError(f"{p} is not an MCAP file (bad magic bytes)")
     sc.summary_channels(buf)
     try:
-        off, complete = sc.records(buf, len(_MAGIC), len(buf), top=True)
+        with quiet_gc():
+            off, complete = sc.records(buf, len(_MAGIC), len(buf), top=True)
         if not complete and off < len(buf):
             error = f"incomplete record at byte {off} of {len(buf)}"
     except ReplayError:
@@ -812,6 +846,7 @@ class ReplayReport:
     flight_s: float = 0.0
     wall_s: float = 0.0
     rtf: float = 0.0
+    parallel_read: bool = False     # the log was read by a forked process while the core replayed
     trace: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
@@ -874,8 +909,9 @@ def _estimate_dict(e: Any) -> dict[str, Any]:
 
 
 class _Progress:
-    def __init__(self, total: int, enabled: bool, stream: Any = None) -> None:
+    def __init__(self, total: int, enabled: bool, stream: Any = None, unit: str = "calls") -> None:
         self.total = max(1, total)
+        self.unit = unit
         self.enabled = enabled
         self.stream = stream or sys.stderr
         self.t0 = time.monotonic()
@@ -890,12 +926,151 @@ class _Progress:
         self.last = now
         self.shown = True
         end = "\r" if self.tty else "\n"
-        print(f"replay: {100.0 * done / self.total:5.1f}% ({done}/{self.total} calls)", end=end,
+        print(f"replay: {100.0 * done / self.total:5.1f}% ({done}/{self.total} {self.unit})", end=end,
               file=self.stream, flush=True)
 
     def finish(self) -> None:
         if self.enabled and self.shown:
-            print(f"replay: 100.0% ({self.total}/{self.total} calls)", file=self.stream, flush=True)
+            print(f"replay: 100.0% ({self.total}/{self.total} {self.unit})", file=self.stream, flush=True)
+
+
+class _Driver:
+    """A fresh :class:`FlightCore` re-driven with recorded calls; per-tick outputs kept for the comparison.
+
+    :meth:`feed` takes calls in log order (any number of batches), :meth:`finish` compares the
+    replayed setpoints with the recorded ones. Used whole by :func:`replay` and batch by batch by
+    :func:`companion.recording.parallel_replay.replay_log` (reading overlapped with the replay).
+    """
+
+    def __init__(self, run: RecordedRun, config_overrides: dict[str, Any] | None,
+                 config_file: str | Path | None) -> None:
+        from companion.core import FlightCore, Phase
+        cfg, rc, changed = build_config(run, config_overrides, config_file)
+        try:
+            self.core = FlightCore(cfg, rc_enabled=rc)
+        except ImportError as exc:
+            raise ReplayError(f"cannot build the flight core: {exc}") from None
+        self.rep = ReplayReport(what_if=bool(changed), changed_keys=changed, rc_enabled=rc)
+        self.tick_t: list[int] = []
+        self.tick_sp: list[Any] = []           # RateThrustSetpoint or None
+        self.tick_phase: list[Any] = []
+        self.last_landing: tuple[int, Any] | None = None  # (t_ns, TickResult): diag flattened once, at the end
+        self._landing = Phase.LANDING
+        self.done = 0                           # calls fed
+
+    def feed(self, calls: list[tuple[int, int, Any]], prog: "_Progress | None" = None) -> None:
+        rep, core = self.rep, self.core
+        on_sample, tick, command = core.on_sample, core.tick, core.command
+        t_app, sp_app, ph_app = self.tick_t.append, self.tick_sp.append, self.tick_phase.append
+        landing = self._landing
+        last_landing = self.last_landing
+        samples = commands = ticks = 0
+        for code, t_ns, payload in calls:
+            if code == CALL_SAMPLE:
+                on_sample(payload, t_ns)
+                samples += 1
+                continue
+            if code == CALL_COMMAND:
+                name, args = payload
+                commands += 1
+                try:
+                    command(name, t_ns, **args)
+                except (RuntimeError, ValueError, TypeError) as exc:
+                    rep.command_errors.append(f"{name} at {t_ns * 1e-9:.3f} s: {exc}")
+                continue
+            res = tick(t_ns)
+            ticks += 1
+            t_app(t_ns)
+            sp_app(res.setpoint)
+            ph_app(res.phase)
+            if res.phase is landing and res.estimate is not None:
+                last_landing = (t_ns, res)
+            if prog is not None and (ticks & 1023) == 0:
+                prog.update(self.done + samples + commands + ticks)
+        self.last_landing = last_landing
+        rep.samples += samples
+        rep.commands += commands
+        rep.ticks += ticks
+        self.done += samples + commands + ticks
+
+    def finish(self, recorded: dict[int, list[tuple]], recorded_td: dict[str, Any]) -> ReplayReport:
+        """Compare with the recorded setpoints (``{t_ns: [(4 values, phase), ...]}``)."""
+        rep, core = self.rep, self.core
+        used: dict[int, int] = {}
+        nf = len(SETPOINT_FIELDS)
+        t_list: list[int] = []
+        sp_rep: list[Any] = []            # RateThrustSetpoint
+        sp_rec: list[tuple] = []          # (4 values, phase); NaN values where none was recorded
+        nan5 = (math.nan,) * nf + (None,)
+        for t_ns, sp, phase in zip(self.tick_t, self.tick_sp, self.tick_phase):
+            rl = recorded.get(t_ns)
+            rec_sp = None
+            if rl:
+                k = used.get(t_ns, 0)
+                if k < len(rl):
+                    rec_sp = rl[k]
+                    used[t_ns] = k + 1
+            if sp is None:
+                if rec_sp is not None:
+                    rep.missing_setpoints += 1
+                continue
+            t_list.append(t_ns)
+            sp_rep.append(sp)
+            if rec_sp is None:
+                rep.extra_setpoints += 1
+                sp_rec.append(nan5)
+                continue
+            sp_rec.append(rec_sp)
+            if rec_sp[nf] is not None and rec_sp[nf] != phase.value:
+                rep.phase_mismatches += 1
+        # the comparison, vectorized: |replayed - recorded| per field; NaN on both sides is equal,
+        # NaN on one side is an infinite difference
+        a = np.asarray(list(map(_SP_VALUES, sp_rep)), dtype=float).reshape(-1, nf)
+        b = np.asarray(list(map(_REC_VALUES, sp_rec)), dtype=float).reshape(-1, nf)
+        compared = np.fromiter((r is not nan5 for r in sp_rec), dtype=bool, count=len(sp_rec))
+        rep.compared_ticks = int(compared.sum())
+        with np.errstate(invalid="ignore"):
+            d = np.where(a == b, 0.0, np.abs(a - b))      # (a == b also for equal infinities)
+        an, bn = np.isnan(a), np.isnan(b)
+        d[an & bn] = 0.0
+        d[an ^ bn] = math.inf
+        d[~compared] = 0.0
+        fmax = d.max(axis=0).tolist() if len(d) else [0.0] * nf
+        fsq = (d * d).sum(axis=0).tolist() if len(d) else [0.0] * nf
+        differ = (d > 0.0).any(axis=1)
+        rep.differing_ticks = int(differ.sum())
+        if rep.differing_ticks:
+            rep.first_difference_t_s = t_list[int(np.argmax(differ))] * 1e-9
+        rep.field_max_abs_diff = dict(zip(SETPOINT_FIELDS, fmax))
+        n = max(1, rep.compared_ticks)
+        rep.field_rms_diff = {k: math.sqrt(s / n) for k, s in zip(SETPOINT_FIELDS, fsq)}
+        rep.max_setpoint_abs_diff = max(fmax) if fmax else 0.0
+        rep.identical = (rep.max_setpoint_abs_diff == 0.0 and rep.missing_setpoints == 0
+                         and rep.extra_setpoints == 0 and rep.phase_mismatches == 0)
+        rep.final_phase = core.phase.value
+        rep.fault = core.fault
+        if self.tick_t:
+            rep.flight_s = (self.tick_t[-1] - self.tick_t[0]) * 1e-9
+        rep.trace = {"t_s": np.asarray(t_list, dtype=float) * 1e-9, "replayed": a, "recorded": b}
+        # predicted touchdown, replayed and recorded
+        if self.last_landing is not None:
+            t_ns, res = self.last_landing
+            rep.replayed_touchdown = _touchdown(t_ns, _estimate_dict(res.estimate), res.diag,
+                                                core.t0_s, core.tf_s)
+        else:
+            rep.replayed_touchdown = _touchdown(None, None, None, core.t0_s, core.tf_s)
+        rep.recorded_touchdown = recorded_td
+        rep.touchdown_change = {}
+        for k, v in rep.replayed_touchdown.items():
+            o = rep.recorded_touchdown.get(k)
+            if isinstance(v, (int, float)) and isinstance(o, (int, float)) and math.isfinite(v - o):
+                rep.touchdown_change[k] = v - o
+        return rep
+
+
+def no_ticks_error(run: RecordedRun) -> ReplayError:
+    present = ", ".join(run.topics[:8]) or "none"
+    return ReplayError(f"{run.path}: no /core/tick messages to replay (topics: {present})")
 
 
 def replay(run: RecordedRun, config_overrides: dict[str, Any] | None = None, *,
@@ -921,127 +1096,25 @@ def replay(run: RecordedRun, config_overrides: dict[str, Any] | None = None, *,
     ConfigError
         A bad override or config file.
     """
-    from companion.core import FlightCore, Phase
-
     if not any(c[0] == CALL_TICK for c in run.calls):
-        present = ", ".join(run.topics[:8]) or "none"
-        raise ReplayError(f"{run.path}: no /core/tick messages to replay (topics: {present})")
-    cfg, rc, changed = build_config(run, config_overrides, config_file)
-    try:
-        core = FlightCore(cfg, rc_enabled=rc)
-    except ImportError as exc:
-        raise ReplayError(f"cannot build the flight core: {exc}") from None
+        raise no_ticks_error(run)
+    drv = _Driver(run, config_overrides, config_file)
     calls = run.calls
     if run.truncated:
         # the last tick's outputs may be cut off mid-way: replay up to the tick before it
         last = max(i for i, c in enumerate(calls) if c[0] == CALL_TICK)
         calls = calls[:last]
-    rep = ReplayReport(what_if=bool(changed), changed_keys=changed, rc_enabled=rc,
-                       truncated=run.truncated, notice=run.notice, bad_samples=run.bad_samples,
-                       recorder_dropped=run.recorder_dropped, same_code=same_code(run))
-    recorded = run.setpoints
-    used: dict[int, int] = {}
-    nf = len(SETPOINT_FIELDS)
-    t_list: list[int] = []
-    sp_rep: list[tuple] = []
-    sp_rec: list[tuple] = []          # (4 values, phase); NaN values where none was recorded
-    nan5 = (math.nan,) * nf + (None,)
-    last_landing: tuple[int, Any] | None = None    # (t_ns, TickResult): diag flattened once, at the end
-    landing = Phase.LANDING
+    rep = drv.rep
+    rep.truncated, rep.notice, rep.bad_samples = run.truncated, run.notice, run.bad_samples
+    rep.recorder_dropped, rep.same_code = run.recorder_dropped, same_code(run)
     prog = _Progress(len(calls), progress)
-    on_sample, tick, command = core.on_sample, core.tick, core.command
     wall0 = time.perf_counter()
-    first_tick_ns: int | None = None
-    last_tick_ns: int | None = None
-    for i, (code, t_ns, payload) in enumerate(calls):
-        if code == CALL_SAMPLE:
-            on_sample(payload, t_ns)
-            rep.samples += 1
-            continue
-        if code == CALL_COMMAND:
-            name, args = payload
-            rep.commands += 1
-            try:
-                command(name, t_ns, **args)
-            except (RuntimeError, ValueError, TypeError) as exc:
-                rep.command_errors.append(f"{name} at {t_ns * 1e-9:.3f} s: {exc}")
-            continue
-        # tick
-        if first_tick_ns is None:
-            first_tick_ns = t_ns
-        last_tick_ns = t_ns
-        res = tick(t_ns)
-        rep.ticks += 1
-        if progress and (rep.ticks & 1023) == 0:
-            prog.update(i)
-        rl = recorded.get(t_ns)
-        rec_sp = None
-        if rl:
-            k = used.get(t_ns, 0)
-            if k < len(rl):
-                rec_sp = rl[k]
-                used[t_ns] = k + 1
-        sp = res.setpoint
-        if res.phase is landing and res.estimate is not None:
-            last_landing = (t_ns, res)
-        if sp is None:
-            if rec_sp is not None:
-                rep.missing_setpoints += 1
-            continue
-        t_list.append(t_ns)
-        sp_rep.append((sp.roll_rate_rad_s, sp.pitch_rate_rad_s, sp.yaw_rate_rad_s, sp.thrust_norm))
-        if rec_sp is None:
-            rep.extra_setpoints += 1
-            sp_rec.append(nan5)
-            continue
-        sp_rec.append(rec_sp)
-        if rec_sp[nf] is not None and rec_sp[nf] != res.phase.value:
-            rep.phase_mismatches += 1
-    rep.wall_s = time.perf_counter() - wall0
-    prog.finish()
-    # the comparison, vectorized: |replayed - recorded| per field; NaN on both sides is equal,
-    # NaN on one side is an infinite difference
-    a = np.asarray(sp_rep, dtype=float).reshape(-1, nf)
-    b = np.asarray([r[:nf] for r in sp_rec], dtype=float).reshape(-1, nf)
-    compared = np.fromiter((r is not nan5 for r in sp_rec), dtype=bool, count=len(sp_rec))
-    rep.compared_ticks = int(compared.sum())
-    with np.errstate(invalid="ignore"):
-        d = np.where(a == b, 0.0, np.abs(a - b))      # (a == b also for equal infinities)
-    an, bn = np.isnan(a), np.isnan(b)
-    d[an & bn] = 0.0
-    d[an ^ bn] = math.inf
-    d[~compared] = 0.0
-    fmax = d.max(axis=0).tolist() if len(d) else [0.0] * nf
-    fsq = (d * d).sum(axis=0).tolist() if len(d) else [0.0] * nf
-    differ = (d > 0.0).any(axis=1)
-    rep.differing_ticks = int(differ.sum())
-    if rep.differing_ticks:
-        rep.first_difference_t_s = t_list[int(np.argmax(differ))] * 1e-9
-    rep.field_max_abs_diff = dict(zip(SETPOINT_FIELDS, fmax))
-    n = max(1, rep.compared_ticks)
-    rep.field_rms_diff = {k: math.sqrt(s / n) for k, s in zip(SETPOINT_FIELDS, fsq)}
-    rep.max_setpoint_abs_diff = max(fmax) if fmax else 0.0
-    rep.identical = (rep.max_setpoint_abs_diff == 0.0 and rep.missing_setpoints == 0
-                     and rep.extra_setpoints == 0 and rep.phase_mismatches == 0)
-    rep.final_phase = core.phase.value
-    rep.fault = core.fault
-    if first_tick_ns is not None and last_tick_ns is not None:
-        rep.flight_s = (last_tick_ns - first_tick_ns) * 1e-9
+    with quiet_gc():
+        drv.feed(calls, prog if progress else None)
+        rep.wall_s = time.perf_counter() - wall0
+        prog.finish()
+        drv.finish(run.setpoints, recorded_touchdown(run))
     rep.rtf = rep.flight_s / rep.wall_s if rep.wall_s > 0 else math.inf
-    rep.trace = {"t_s": np.asarray(t_list, dtype=float) * 1e-9, "replayed": a, "recorded": b}
-    # predicted touchdown, replayed and recorded
-    if last_landing is not None:
-        t_ns, res = last_landing
-        rep.replayed_touchdown = _touchdown(t_ns, _estimate_dict(res.estimate), res.diag,
-                                            core.t0_s, core.tf_s)
-    else:
-        rep.replayed_touchdown = _touchdown(None, None, None, core.t0_s, core.tf_s)
-    rep.recorded_touchdown = recorded_touchdown(run)
-    rep.touchdown_change = {}
-    for k, v in rep.replayed_touchdown.items():
-        o = rep.recorded_touchdown.get(k)
-        if isinstance(v, (int, float)) and isinstance(o, (int, float)) and math.isfinite(v - o):
-            rep.touchdown_change[k] = v - o
     return rep
 
 
@@ -1142,14 +1215,15 @@ def main_replay(argv: list[str] | None = None) -> int:
     try:
         args = ap.parse_args(argv)
         overrides = dict(parse_override(s) for s in args.set)
-        run = read_log(args.log_file, keep_topics=REPLAY_KEEP_TOPICS)
+        from companion.recording.parallel_replay import replay_log
+        run, rep = replay_log(args.log_file, overrides, config_file=args.config,
+                              progress=not args.no_progress)
         if run.notice:
             print(f"companion replay: {run.notice}", file=sys.stderr)
-        if run.recorder_dropped:
-            print(f"companion replay: warning: the recorder dropped {run.recorder_dropped} messages "
+        if rep.recorder_dropped:
+            print(f"companion replay: warning: the recorder dropped {rep.recorder_dropped} messages "
                   "during the run (queue full); the replay may diverge where inputs are missing",
                   file=sys.stderr)
-        rep = replay(run, overrides, config_file=args.config, progress=not args.no_progress)
     except _ArgError as exc:
         print(f"companion replay: {exc}", file=sys.stderr)
         return 2

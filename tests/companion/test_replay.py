@@ -112,6 +112,13 @@ def stub_controller(monkeypatch):
     return StubController
 
 
+def install_stub_controller() -> None:
+    """The stub in a fresh process (the CLI test): ``sys.modules`` as the fixture sets it."""
+    mod = types.ModuleType("companion.controller.pipeline")
+    mod.Controller = StubController
+    sys.modules["companion.controller.pipeline"] = mod
+
+
 # --------------------------------------------------------------------------- synthetic flight
 class _DummyLink:
     status = None
@@ -253,6 +260,110 @@ def test_truncated_log_replays_readable_part_with_notice(flight, tmp_path):
     assert rep.truncated and rep.max_setpoint_abs_diff == 0.0 and rep.identical
 
 
+# --------------------------------------------------------------------------- streaming replay
+def _same_report(a, b) -> None:
+    da, db = a.to_dict(), b.to_dict()
+    for k in ("wall_s", "rtf", "parallel_read"):
+        da.pop(k), db.pop(k)
+    assert da == db
+    for k in a.trace:
+        np.testing.assert_array_equal(a.trace[k], b.trace[k])
+
+
+def _forked(rep) -> None:
+    import threading
+    if threading.active_count() == 1:       # (with other threads alive it must not fork)
+        assert rep.parallel_read
+
+
+@pytest.mark.parametrize("what_if", [None, {"controller.roll.ref_alpha_1_s": 25.0}])
+def test_streamed_replay_equals_read_then_replay(flight, what_if):
+    from companion.recording.parallel_replay import replay_log
+    run = read_log(flight)
+    seq = replay(run, what_if)
+    run2, par = replay_log(flight, what_if, parallel=True)
+    _forked(par)
+    _same_report(seq, par)
+    assert par.identical == (what_if is None)
+    assert run2.calls == run.calls or repr(run2.calls) == repr(run.calls)   # (NaN != NaN in samples)
+    assert run2.setpoints.keys() == run.setpoints.keys()
+    assert repr(run2.setpoints) == repr(run.setpoints)
+    assert run2.metadata == run.metadata and run2.attachments == run.attachments
+    assert run2.topic_counts == run.topic_counts and run2.duration_s == run.duration_s
+    assert run2.messages("/recorder/stats") == run.messages("/recorder/stats")
+    # the small-file default reads in one process, with the same result
+    run3, inline = replay_log(flight, what_if, parallel=False)
+    assert not inline.parallel_read
+    _same_report(seq, inline)
+
+
+def test_streamed_replay_of_truncated_log_stops_before_the_last_tick(flight, tmp_path):
+    from companion.recording.parallel_replay import replay_log
+    data = flight.read_bytes()
+    for frac in (0.35, 0.6, 0.93):
+        cut = tmp_path / f"cut{frac}.mcap"
+        cut.write_bytes(data[: int(len(data) * frac)])
+        seq = replay(read_log(cut))
+        run, par = replay_log(cut, parallel=True)
+        _forked(par)
+        assert run.truncated and par.truncated and par.notice == seq.notice
+        assert par.ticks == seq.ticks > 0
+        _same_report(seq, par)
+
+
+def test_streamed_replay_without_ticks_or_config_is_a_replay_error(tmp_path):
+    from companion.recording.parallel_replay import replay_log
+    p = tmp_path / "nocore.mcap"
+    rec = McapRecorder(p)
+    rec.log("/estimate", 1_000, {"height_m": 1.0})
+    rec.close()
+    with pytest.raises(ReplayError, match="no /core/tick"):
+        replay_log(p, parallel=True)
+
+
+def test_streamed_replay_reader_death_is_a_replay_error(flight):
+    """A reader that dies without a result (killed, out of memory) ends the replay with a clear
+    error. In a fresh process: with other threads alive (as in a full test run) it does not fork."""
+    code = f"""
+import os, sys
+sys.path.insert(0, {str(Path(__file__).parent)!r})
+import test_replay
+test_replay.install_stub_controller()
+from companion.recording import parallel_replay as pr
+from companion.recording.replay import ReplayError
+pr._reader = lambda path, keep, fd: os._exit(9)
+try:
+    pr.replay_log(sys.argv[1], parallel=True)
+except ReplayError as exc:
+    print("ERR", exc)
+"""
+    r = subprocess.run([sys.executable, "-c", code, str(flight)], capture_output=True, text=True,
+                       timeout=120, cwd=REPO)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.startswith("ERR ") and "ended without a result" in r.stdout, r.stdout
+
+
+def test_companion_replay_cli_reads_in_a_forked_process(flight):
+    """``companion replay`` (a fresh process, no other threads) forks its reader for a big log and
+    reports the same figures as the in-process read-then-replay."""
+    big = flight.with_name("big.mcap")
+    synthetic_flight(big, hold_s=12.0)
+    assert big.stat().st_size > (1 << 20)
+    code = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
+            "import test_replay; test_replay.install_stub_controller(); "
+            "from companion.recording.replay import main_replay; "
+            f"sys.exit(main_replay([{str(big)!r}, '--json', '--no-progress']))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert r.returncode == 0, r.stderr[-2000:]
+    d = json.loads(r.stdout.strip().splitlines()[-1])
+    assert d["parallel_read"] is True
+    seq = replay(read_log(big)).to_dict()
+    for k in ("ticks", "compared_ticks", "max_setpoint_abs_diff", "identical", "samples", "commands",
+              "final_phase", "recorded_touchdown", "replayed_touchdown"):
+        assert d[k] == json.loads(json.dumps(seq[k])), k
+    assert d["identical"] and d["ticks"] > 3500
+
+
 @pytest.mark.parametrize("content,match", [
     (None, "not found"),
     (b"", "empty"),
@@ -266,6 +377,10 @@ def test_read_log_bad_files_raise_one_line_replay_error(tmp_path, content, match
     with pytest.raises(ReplayError, match=match) as ei:
         read_log(p)
     assert "\n" not in str(ei.value) and isinstance(ei.value, CompanionError)
+    from companion.recording.parallel_replay import replay_log
+    with pytest.raises(ReplayError, match=match) as ei2:     # the streamed replay: the same error
+        replay_log(p, parallel=True)
+    assert str(ei2.value) == str(ei.value)
 
 
 def test_replay_log_without_core_topics_is_a_replay_error(tmp_path):
@@ -312,6 +427,10 @@ def test_replay_progress_line_on_stderr(flight, monkeypatch, capsys):
     replay(read_log(flight), progress=True)
     err = capsys.readouterr().err
     assert "replay:" in err and "%" in err and err.strip().endswith("calls)")
+    from companion.recording.parallel_replay import replay_log
+    replay_log(flight, progress=True, parallel=True)     # streamed: progress through the file
+    err = capsys.readouterr().err
+    assert "replay:" in err and err.strip().endswith(f"({flight.stat().st_size}/{flight.stat().st_size} bytes)")
 
 
 def test_replay_is_fast(tmp_path, stub_controller):
