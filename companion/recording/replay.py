@@ -795,6 +795,8 @@ def build_config(run: RecordedRun, overrides: dict[str, Any] | None = None,
     for k, v in ov.items():
         set_dotted(data, k, v)
     cfg = from_dict(AppConfig, data)
+    if not ov and config_file is None:
+        return cfg, rc, changed          # the recorded configuration itself: nothing else changed
     try:
         base_flat = _flat(to_dict(from_dict(AppConfig, base))) if base else {}
     except ConfigError:
