@@ -109,6 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--config", metavar="FILE")
     rp.add_argument("--set", metavar="KEY=VALUE", action="append", default=[])
     rp.add_argument("--json", action="store_true")
+    rp.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
 
     rep = sub.add_parser("report", help="figures and a Markdown summary from an MCAP log")
     rep.add_argument("log_file", metavar="LOG.mcap")

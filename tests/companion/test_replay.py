@@ -492,9 +492,10 @@ def test_end_to_end_demo_log_replays_bit_identically(tmp_path):
     r = subprocess.run([sys.executable, "-m", "companion", "demo", "--log", str(log)],
                        capture_output=True, text=True, timeout=600, cwd=REPO)
     assert log.exists(), r.stderr[-2000:]
-    r = subprocess.run([sys.executable, "-m", "companion", "replay", str(log), "--json"],
+    r = subprocess.run([sys.executable, "-m", "companion", "replay", str(log), "--json", "--no-progress"],
                        capture_output=True, text=True, timeout=600, cwd=REPO)
     assert r.returncode == 0, r.stderr[-2000:]
+    assert "replay:" not in r.stderr
     d = json.loads(r.stdout.strip().splitlines()[-1])
     assert d["ticks"] > 100
     assert d["max_setpoint_abs_diff"] == 0.0
