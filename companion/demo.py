@@ -151,7 +151,7 @@ class LockstepRun:
         if self.sim.cfg.params_file is not None:
             # the same pre-flight parameter check as `companion fly` (the SITL loaded our file)
             self.mission.preflight_hook = param_preflight
-        self.trace: dict[str, list[float]] = {k: [] for k in TRACE_KEYS}
+        self._rows: list[tuple[float, ...]] = []     # one TRACE_KEYS tuple per tick with a setpoint
         self.mission.on_tick = self._on_tick
         self.sim_ns = 0
 
@@ -168,7 +168,7 @@ class LockstepRun:
     def _on_tick(self, res: TickResult, t_ns: int) -> None:
         if res.setpoint is None:
             return
-        sim, tr = self.sim, self.trace
+        sim = self.sim
         truth = getattr(sim.plant, "truth_pose", None)
         if truth is not None:   # sitl.plant.Plant: plain floats, no PlantState arrays
             n, e, d, w, x, y, z = truth()
@@ -180,21 +180,17 @@ class LockstepRun:
             height = _truth_height(sim)
             pos = sim.plant.state.pos_ned_m
             n, e = float(pos[0]), float(pos[1])
-        tr["t"].append(t_ns * 1e-9)
-        tr["phase"].append(_PHASE_CODE.get(res.phase, -1))
-        tr["height"].append(height)
-        tr["roll"].append(r)
-        tr["pitch"].append(p)
         y_ref = getattr(res.raw_diag, "y_ref", _NAN3)
-        tr["ref_height"].append(float(y_ref[0]))
-        tr["ref_roll"].append(float(y_ref[1]))
-        tr["ref_pitch"].append(float(y_ref[2]))
-        tr["north"].append(n)
-        tr["east"].append(e)
-        tr["thrust"].append(res.setpoint.thrust_norm)
         est = res.estimate
-        tr["height_est"].append(est.height_m if est else math.nan)
-        tr["roll_est"].append(est.roll_rad if est else math.nan)
+        self._rows.append((t_ns * 1e-9, _PHASE_CODE.get(res.phase, -1), height, r, p, float(y_ref[0]),
+                           float(y_ref[1]), float(y_ref[2]), n, e, res.setpoint.thrust_norm,
+                           est.height_m if est else math.nan, est.roll_rad if est else math.nan))
+
+    @property
+    def trace(self) -> dict[str, np.ndarray]:
+        """The per-tick trace so far, ``TRACE_KEYS`` -> array (truth, reference, estimate, thrust)."""
+        a = np.asarray(self._rows, dtype=float).reshape(-1, len(TRACE_KEYS))
+        return {k: a[:, i].copy() for i, k in enumerate(TRACE_KEYS)}
 
     async def run(self) -> DemoResult:
         sim, clock = self.sim, self.clock
@@ -252,7 +248,7 @@ class LockstepRun:
         await self.link.close()
         wall = time.perf_counter() - wall0
         truth = sim.result()
-        tr = {k: np.asarray(v, dtype=float) for k, v in self.trace.items()}
+        tr = self.trace
         metrics = compute_metrics(mres, truth, tr, self.sim_ns * 1e-9, wall)
         self.rec.log("/result", clock.now_ns(), {k: v for k, v in metrics.items()
                                                   if isinstance(v, (int, float, bool, str)) or v is None})
