@@ -303,6 +303,7 @@ def _demo_variants(args: argparse.Namespace, cfg, variants, live: Any) -> int:
     from companion.demo import DemoOptions, run_lockstep
 
     rows = []
+    logs: list[str] = []
     all_ok = True
     for i, (name, rc) in enumerate(variants):
         opts = DemoOptions(slope_roll_deg=cfg.slope.roll_deg, slope_pitch_deg=cfg.slope.pitch_deg,
@@ -312,6 +313,8 @@ def _demo_variants(args: argparse.Namespace, cfg, variants, live: Any) -> int:
         log_path = args.log
         if log_path and len(variants) > 1 and i > 0:
             log_path = log_path.replace(".mcap", "") + "_norc.mcap"
+        if log_path:
+            logs.append(f"{log_path} ({name})" if len(variants) > 1 else log_path)
         run_cfg = _variant_cfg(args, cfg, rc)
         from companion.demo import DEFAULT_PARAMS_FILE
         rec = _open_recorder(log_path, run_cfg, lockstep=True, live=live, metadata={
@@ -340,8 +343,8 @@ def _demo_variants(args: argparse.Namespace, cfg, variants, live: Any) -> int:
     print(f"slope-lander demo: {cfg.slope.roll_deg:g}° roll / {cfg.slope.pitch_deg:g}° pitch slope, "
           f"from {args.height:g} m, seed {args.seed}, mismatch {args.mismatch}, wind {args.wind:g} m/s")
     print(_demo_table(rows))
-    if args.log:
-        print(f"log: {args.log}")
+    for log_line in logs:                     # one line per log written (--compare writes two)
+        print(f"log: {log_line}")
     if args.json:
         _print_rows_json(rows)
     return EXIT_OK if all_ok else EXIT_FAILSAFE
