@@ -224,13 +224,14 @@ def _open_recorder(path: str | None, cfg, *, lockstep: bool = False, live: Any =
     ``path`` only there.
 
     In lockstep nothing waits on the wall clock, so the recorder blocks instead of dropping when
-    its queue is full: a demo log is complete.
+    its queue is full (a demo log is complete), and it encodes inline instead of in a writer
+    thread (the thread only costs GIL hand-overs there).
     """
     from companion.recording.base import NullRecorder
     if not path and live is None:
         return NullRecorder()
     from companion.recording.mcap_recorder import McapLogHandler, McapRecorder
-    rec = McapRecorder(path or None, block_when_full=lockstep, live=live,
+    rec = McapRecorder(path or None, block_when_full=lockstep, threaded=not lockstep, live=live,
                        run_metadata={k: str(v) for k, v in (metadata or {}).items()})
     for f in params_files or []:
         try:

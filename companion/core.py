@@ -250,6 +250,9 @@ _KEY_CACHE: dict[tuple[str, ...], tuple[str, ...]] = {}
 def _diag_dict(diag: Any) -> dict[str, float]:
     if isinstance(diag, dict):
         return diag
+    flat = getattr(diag, "as_flat_dict", None)
+    if flat is not None:
+        return flat()
     if hasattr(diag, "as_dict"):
         # flat names without dots, so Foxglove message paths (/control/diag.y_ref_roll) work
         d = diag.as_dict()

@@ -184,8 +184,31 @@ class Diagnostics:
 
     def as_dict(self) -> dict[str, float]:
         """Flat ``name -> float`` mapping (e.g. ``"u0.roll"``, ``"x_bar.height.1"``) for a recorder."""
-        out: dict[str, float] = {"t_s": self.t_s, "plan_index": float(self.plan_index), "phase": float(self.phase),
-                                 "estimate_ok": float(self.estimate_ok), "rc_enabled": float(self.rc_enabled)}
+        return self._flat(".")
+
+    def as_flat_dict(self) -> dict[str, float]:
+        """:meth:`as_dict` with ``_`` for ``.`` in the names (``u0_roll``: Foxglove message paths)."""
+        return self._flat("_")
+
+    def _flat(self, sep: str) -> dict[str, float]:
+        lat = self.lateral
+        shape = (len(self.y), len(self.y_ref), len(self.u0), len(self.v), len(self.delta_hat), len(self.u_cmd),
+                 len(self.u_applied), len(self.x_bar), len(self.saturated), -1 if lat is None else len(lat), sep)
+        keys = _DIAG_KEYS.get(shape)
+        if keys is None:
+            d = self._as_dict_any_shape()
+            if shape[:7] != (4,) * 7 or shape[7] != 8 or shape[8] != 4 or shape[9] not in (-1, 10):
+                return d if sep == "." else {k.replace(".", sep): v for k, v in d.items()}
+            keys = _DIAG_KEYS[shape] = tuple(k.replace(".", sep) for k in d)
+        return dict(zip(keys, map(float, (self.t_s, self.plan_index, self.phase, self.estimate_ok, self.rc_enabled,
+                                          *self.y, *self.y_ref, *self.u0, *self.v, *self.delta_hat, *self.u_cmd,
+                                          *self.u_applied, *self.x_bar, *self.saturated, *(lat or ())))))
+
+    def _as_dict_any_shape(self) -> dict[str, float]:
+        """:meth:`as_dict` built name by name (the layout of the usual shapes is cached from it)."""
+        out: dict[str, float] = {"t_s": float(self.t_s), "plan_index": float(self.plan_index),
+                                 "phase": float(self.phase), "estimate_ok": float(self.estimate_ok),
+                                 "rc_enabled": float(self.rc_enabled)}
         for nm in ("y", "y_ref", "u0", "v", "delta_hat", "u_cmd", "u_applied"):
             for ch, val in zip(CHANNELS, getattr(self, nm)):
                 out[f"{nm}.{ch}"] = float(val)
@@ -198,6 +221,10 @@ class Diagnostics:
                 for k, nm in enumerate(LATERAL_DIAG_FIELDS):
                     out[f"lateral.{ax}.{nm}"] = float(self.lateral[len(LATERAL_DIAG_FIELDS) * j + k])
         return out
+
+
+#: :meth:`Diagnostics.as_dict` names of the controller's tuple shapes (lateral mode or not)
+_DIAG_KEYS: dict[tuple[int, ...], tuple[str, ...]] = {}
 
 
 @dataclass(frozen=True, slots=True, eq=False)

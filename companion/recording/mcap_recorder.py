@@ -60,6 +60,11 @@ from mcap.data_stream import RecordBuilder
 from mcap.records import ChunkIndex
 from mcap.writer import CompressionType, Writer
 
+try:                                   # ~8x faster JSON encoding (declared dependency; json fallback)
+    import orjson as _orjson
+except ImportError:  # pragma: no cover
+    _orjson = None
+
 from companion.errors import CompanionError
 
 log = logging.getLogger(__name__)
@@ -240,6 +245,31 @@ def _sanitize(v: Any, path: str, infs: list[str]) -> Any:
 
 
 _dumps = json.JSONEncoder(allow_nan=False, separators=(",", ":"), default=_default).encode
+
+
+def _dumps_fast(fields: dict[str, Any]) -> bytes:
+    """``_dumps(fields).encode()``, through orjson when it can (same values; the float text may
+    differ, e.g. ``1e-5`` for ``1e-05``).
+
+    orjson writes NaN and ±inf as ``null`` without a word, so output containing ``null`` goes the
+    standard library's way (which raises ValueError on a non-finite float: the caller's slow path
+    then marks where ±inf was). Whatever orjson refuses (non-str keys, ints beyond 64 bits) too.
+
+    Raises
+    ------
+    ValueError
+        A non-finite float (from ``_dumps``).
+    TypeError
+        Not JSON-encodable at all.
+    """
+    if _orjson is not None:
+        try:
+            data = _orjson.dumps(fields, default=_default)
+        except TypeError:              # (orjson.JSONEncodeError is a TypeError)
+            data = b"null"
+        if b"null" not in data:
+            return data
+    return _dumps(fields).encode()
 
 
 # ----------------------------------------------------------------------------- run metadata
@@ -433,6 +463,12 @@ class McapRecorder:
         full, ``log`` waits (up to ``block_timeout_s``) until the writer has drained it to half
         instead of dropping, so the log is complete and the replay bit-identical. Never use it in
         a real flight: there the default drop-and-count keeps the control loop unblocked.
+    threaded : bool
+        Encode and write in a writer thread (default; what a real flight needs). False, for
+        lockstep / offline runs only: no thread, the caller's ``log`` encodes each batch of
+        ``inline_batch`` messages itself (nothing then waits on the wall clock, and a writer
+        thread only costs GIL hand-overs: a lockstep demo took 2.4x as long with it). The file is
+        the same; a writer error still never reaches the caller (logged, logging stops).
 
     Raises
     ------
@@ -449,13 +485,15 @@ class McapRecorder:
     greedy_backlog = 2000
     #: longest a ``block_when_full`` log() call waits before it drops after all
     block_timeout_s = 10.0
+    #: ``threaded=False``: queued messages encoded per inline batch
+    inline_batch = 512
 
     def __init__(self, path: str | os.PathLike[str], *, chunk_size: int = 256 * 1024,
                  flush_interval_s: float = 1.0, queue_max: int = 100_000,
                  compression: str = "zstd", run_metadata: dict[str, Any] | None = None,
                  pose_from_estimate: bool = True, fsync: bool = False,
                  wake_topic: str | None = "/loop/timing", block_when_full: bool = False,
-                 live: Any = None) -> None:
+                 live: Any = None, threaded: bool = True) -> None:
         if chunk_size <= 0:
             raise ValueError(f"chunk_size must be > 0, got {chunk_size}")
         if not (flush_interval_s > 0 and math.isfinite(flush_interval_s)):
@@ -505,8 +543,15 @@ class McapRecorder:
         self._writer.start(profile="", library=f"slope-lander/{__version__} mcap-python")
         self._writer.add_metadata("run", collect_run_metadata(run_metadata))
         self._file.flush()
-        self._thread = threading.Thread(target=self._run, name="mcap-recorder", daemon=True)
-        self._thread.start()
+        self._thread: threading.Thread | None = None
+        self._pump_lock = threading.Lock()
+        if threaded:
+            self._thread = threading.Thread(target=self._run, name="mcap-recorder", daemon=True)
+            self._thread.start()
+        else:
+            self._next_flush = time.monotonic() + self.flush_interval_s
+            self.log = self._log_inline                # type: ignore[method-assign]
+            self.log_mavlink = self._log_mavlink_inline  # type: ignore[method-assign]
         atexit.register(self.close)
 
     # ----------------------------------------------------------- control path (cheap, never blocks)
@@ -529,11 +574,42 @@ class McapRecorder:
         self.last_t_ns = t_ns
         q.append((_MAV, f"/link/{direction}/{msg_name}", t_ns, dict(fields), raw))
 
+    def _log_inline(self, topic: str, t_ns: int, fields: dict[str, Any]) -> None:
+        McapRecorder.log(self, topic, t_ns, fields)
+        if len(self._q) >= self.inline_batch:
+            self._pump()
+
+    def _log_mavlink_inline(self, direction: str, msg_name: str, fields: dict[str, Any], raw: bytes,
+                            t_ns: int) -> None:
+        McapRecorder.log_mavlink(self, direction, msg_name, fields, raw, t_ns)
+        if len(self._q) >= self.inline_batch:
+            self._pump()
+
+    def _pump(self, final: bool = False) -> None:
+        """``threaded=False``: encode what is queued now, on the caller's thread (one at a time:
+        a log line from another thread while a batch is written just queues). Never raises."""
+        if not self._pump_lock.acquire(blocking=final):
+            return
+        try:
+            if self._failed is None:
+                self._drain(yielding=False)
+                if final:
+                    self._finish()
+                else:
+                    self._maybe_flush()
+        except BaseException as exc:  # noqa: BLE001 (a failing log must not stop the run)
+            self._writer_failed(exc)
+        finally:
+            self._pump_lock.release()
+
     def _make_room(self) -> bool:
         """Slow path of a full queue (or a closed recorder): True if the message may be queued."""
         if self._closed:
             self._stats.dropped_after_close += 1
             return False
+        if self._thread is None:              # inline: make the room now
+            self._pump()
+            return self._failed is None
         if self._block and threading.current_thread() is not self._thread:
             deadline = time.monotonic() + self.block_timeout_s
             low = self.queue_max // 2
@@ -591,8 +667,11 @@ class McapRecorder:
         atexit.unregister(self.close)
         self._stop.set()
         self._wake.set()
-        self._thread.join(timeout_s)
-        if self._thread.is_alive():
+        if self._thread is None:
+            self._pump(final=True)
+        else:
+            self._thread.join(timeout_s)
+        if self._thread is not None and self._thread.is_alive():
             log.error("mcap recorder: writer did not finish within %.0f s; %s left unfinished",
                       timeout_s, self.path)
             return
@@ -617,21 +696,28 @@ class McapRecorder:
                     self._maybe_flush()
                 if stopping:
                     self._drain(yielding=False)
-                    self._write_stats()
-                    w.add_metadata("recorder_stats", {k: json.dumps(v) for k, v in
-                                                      self._stats.as_dict().items()})
-                    w.finish()
-                    self._file.flush()
-                    if self._fsync:
-                        os.fsync(self._file.fileno())
-                    self._close_live()
+                    self._finish()
                     return
         except BaseException as exc:  # noqa: BLE001 (a dead writer must not kill the flight)
-            self._failed = exc
-            log.exception("mcap recorder: writer thread failed; logging stops")
-            self._closed = True
-            self._q.clear()
-            self._close_live()
+            self._writer_failed(exc)
+
+    def _finish(self) -> None:
+        """Summary and footer, after the last message (the queue is drained)."""
+        w = self._writer
+        self._write_stats()
+        w.add_metadata("recorder_stats", {k: json.dumps(v) for k, v in self._stats.as_dict().items()})
+        w.finish()
+        self._file.flush()
+        if self._fsync:
+            os.fsync(self._file.fileno())
+        self._close_live()
+
+    def _writer_failed(self, exc: BaseException) -> None:
+        self._failed = exc
+        log.exception("mcap recorder: writer failed; logging stops", exc_info=exc)
+        self._closed = True
+        self._q.clear()
+        self._close_live()
 
     def _close_live(self) -> None:
         if self._live is not None:
@@ -760,7 +846,7 @@ class McapRecorder:
         try:
             if sig in ch.ok_sigs:
                 try:
-                    data = _dumps(fields)
+                    data = _dumps_fast(fields)
                 except ValueError:          # a non-finite float somewhere
                     data = self._encode_slow(ch, fields, check=False)
             else:
@@ -808,7 +894,7 @@ class McapRecorder:
             clean_out[_NONFINITE_KEY] = ";".join(infs)
         return _dumps(clean_out)
 
-    def _add(self, ch: _Channel, t_ns: int, data: str) -> bytes:
+    def _add(self, ch: _Channel, t_ns: int, data: str | bytes) -> bytes:
         t_ns = int(t_ns)                    # validated here: a bad value inside the mcap Writer
         if t_ns < 0:                        # would leave a half-written record in the chunk
             self._stats.negative_times += 1
@@ -816,7 +902,7 @@ class McapRecorder:
         elif t_ns >= 1 << 64:
             t_ns = (1 << 64) - 1
         self._seq = seq = (self._seq + 1) & 0xFFFFFFFF
-        raw = data.encode()
+        raw = data if type(data) is bytes else data.encode()
         self._writer.add_message(ch.id, log_time=t_ns, data=raw, publish_time=t_ns, sequence=seq)
         self._stats.written += 1
         if ch.live is not None:

@@ -217,6 +217,14 @@ def test_predicted_touchdown_error_and_diagnostics_dict() -> None:
     assert flat["saturated.thrust"] in (0.0, 1.0)
     assert all(isinstance(v, float) for v in flat.values())
     assert len(flat) == 5 + 7 * 4 + 8 + 4
+    # the cached-layout build equals the name-by-name one, also in lateral mode and for the recorder
+    lat = dataclasses.replace(d, lateral=tuple(float(i) for i in range(10)))
+    for diag in (d, lat):
+        assert list(diag.as_dict().items()) == list(diag._as_dict_any_shape().items())
+        assert list(diag.as_flat_dict().items()) == [(k.replace(".", "_"), v) for k, v in diag.as_dict().items()]
+    assert lat.as_dict()["lateral.right.pos_ref"] == 8.0 and len(lat.as_dict()) == len(flat) + 10
+    odd = dataclasses.replace(d, y=(1.0, 2.0))              # another shape: built name by name
+    assert odd.as_dict() == odd._as_dict_any_shape() and "y.pitch" not in odd.as_dict()
 
 
 def test_latency_setting_matters_for_the_rc() -> None:
