@@ -218,6 +218,49 @@ def test_recorder_block_when_full_is_lossless(tmp_path):
     assert [d["i"] for tp, _, _, d in msgs if tp == "/a"] == list(range(1000))
 
 
+def _log_some(rec) -> None:
+    rec.metadata("extra", {"k": 1})
+    rec.attach("notes.txt", "text/plain", b"hello")
+    for i in range(2000):
+        rec.log("/a", i, {"i": i, "x": math.nan if i % 7 == 0 else i * 0.5,
+                          "y": math.inf if i % 11 == 0 else -1.0, "z": None if i % 13 == 0 else "s"})
+        if i % 10 == 0:
+            rec.log_mavlink("in", "HEARTBEAT", {"type": 2}, b"\xfd\x09", i)
+
+
+def test_recorder_inline_mode_writes_the_same_log_without_a_thread(tmp_path):
+    """``threaded=False`` (lockstep): encoded on the caller's thread in batches, the same file content."""
+    import threading
+    before = threading.active_count()
+    with McapRecorder(tmp_path / "t.mcap") as a:
+        _log_some(a)
+    with McapRecorder(tmp_path / "i.mcap", threaded=False) as b:
+        assert threading.active_count() == before
+        _log_some(b)
+    ma, mb = _read_all(tmp_path / "t.mcap"), _read_all(tmp_path / "i.mcap")
+    strip = lambda msgs: [(tp, m.log_time, d) for tp, _, m, d in msgs if tp != "/recorder/stats"]  # noqa: E731
+    assert strip(mb[3]) == strip(ma[3]) and len(strip(mb[3])) == 2000 + 200
+    assert mb[1]["extra"] == ma[1]["extra"] and mb[2] == ma[2]
+    run = read_log(tmp_path / "i.mcap")
+    assert not run.truncated and run.topic_counts["/a"] == 2000
+    assert json.loads(mb[1]["recorder_stats"]["dropped"]) == 0
+
+
+def test_recorder_inline_mode_writer_failure_never_reaches_the_caller(tmp_path, caplog):
+    rec = McapRecorder(tmp_path / "f.mcap", threaded=False)
+
+    def full(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    rec._writer.add_message = full
+    with caplog.at_level(logging.ERROR):
+        for i in range(3000):
+            rec.log("/a", i, {"i": i})          # the batch write fails inside: nothing raised here
+        assert rec.closed
+        rec.close()
+    assert "writer failed" in caplog.text and "No space left" in caplog.text
+
+
 def test_recorder_log_is_cheap(tmp_path):
     """A tick's worth of log() calls costs microseconds (median of bursts: robust to VM noise)."""
     fields = {f"f{i}": float(i) for i in range(16)}
