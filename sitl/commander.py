@@ -213,28 +213,44 @@ class LandDetector:
         self._landed_time: float | None = 0.0 if landed else None
         self.has_low_throttle = landed
         self.has_minimal_thrust = landed
+        self._pver = -1  # params.version of the cached values below
+
+    def _load_params(self) -> None:
+        p = self._params
+        self._third = float(p["LNDMC_TRIG_TIME"]) / 3.0
+        self._ffall_ttri = float(p["LNDMC_FFALL_TTRI"])
+        self._hover = float(p["MPC_THR_HOVER"])
+        self._thr_min = float(p["MPC_THR_MIN"])
+        self._ffall_thr = float(p["LNDMC_FFALL_THR"])
+        self._land_speed_thr = 0.9 * max(float(p["MPC_LAND_SPEED"]), 0.1)
+        self._z_vel_max = float(p["LNDMC_Z_VEL_MAX"])
+        self._xy_vel_max = float(p["LNDMC_XY_VEL_MAX"])
+        self._manthr_min = float(p["MPC_MANTHR_MIN"])
+        self._rot_max = math.radians(float(p["LNDMC_ROT_MAX"]))
+        self._pver = p.version
 
     def update(self, t: float, armed: bool, thrust: float, climb_rate_enabled: bool,
                vz_sp: float, est: VehicleEstimate, rates_xy: tuple[float, float]) -> None:
-        p = self._params
-        third = float(p["LNDMC_TRIG_TIME"]) / 3.0
+        if self._pver != self._params.version:
+            self._load_params()
+        third = self._third
         for h in (self.ground_contact, self.maybe_landed, self.landed):
             h.delay_to_true = third
-        self.freefall.delay_to_true = float(p["LNDMC_FFALL_TTRI"])
-        hover = float(p["MPC_THR_HOVER"])
-        thr_min = float(p["MPC_THR_MIN"])
+        self.freefall.delay_to_true = self._ffall_ttri
+        hover = self._hover
+        thr_min = self._thr_min
         vel = est.vel
         # free fall: specific force below LNDMC_FFALL_THR
         a = est.acc
-        ffall_thr = float(p["LNDMC_FFALL_THR"])
+        ffall_thr = self._ffall_thr
         ff = ffall_thr >= 0.1 and math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]) < ffall_thr
         # ground contact
-        land_speed_thr = 0.9 * max(float(p["MPC_LAND_SPEED"]), 0.1)
-        max_climb = min(land_speed_thr * 0.5, float(p["LNDMC_Z_VEL_MAX"]))
+        land_speed_thr = self._land_speed_thr
+        max_climb = min(land_speed_thr * 0.5, self._z_vel_max)
         if self._landed_time is not None and t - self._landed_time < _LAND_PHASE_TIME_S:
-            max_climb = float(p["LNDMC_Z_VEL_MAX"]) * 2.5
+            max_climb = self._z_vel_max * 2.5
         vertical_movement = abs(vel[2]) > max_climb
-        horizontal_movement = math.hypot(vel[0], vel[1]) > float(p["LNDMC_XY_VEL_MAX"])
+        horizontal_movement = math.hypot(vel[0], vel[1]) > self._xy_vel_max
         sys_low_throttle = thr_min + (hover - thr_min) * 0.3
         self.has_low_throttle = thrust <= sys_low_throttle
         gc = self.has_low_throttle
@@ -255,9 +271,9 @@ class LandDetector:
             if climb_rate_enabled:
                 min_thr = thr_min + (hover - thr_min) * 0.1
             else:
-                min_thr = float(p["MPC_MANTHR_MIN"]) + 0.01
+                min_thr = self._manthr_min + 0.01
             self.has_minimal_thrust = thrust <= min_thr
-            rot_max = math.radians(float(p["LNDMC_ROT_MAX"]))
+            rot_max = self._rot_max
             if self.landed.state:
                 rot_max *= 2.5
             rotating = math.hypot(rates_xy[0], rates_xy[1]) > rot_max
@@ -674,7 +690,13 @@ class Commander:
                 return False
         qq = None
         if use_att:
-            n2 = sum(c * c for c in q) if all(math.isfinite(c) for c in q) else -1.0
+            if type(q) is tuple and len(q) == 4:  # the endpoint's case: the line below, unrolled
+                c0, c1, c2, c3 = q  # (as sum() adds them on CPython 3.11: in order, from int 0)
+                isfinite = math.isfinite
+                n2 = (0 + c0 * c0 + c1 * c1 + c2 * c2 + c3 * c3
+                      if isfinite(c0) and isfinite(c1) and isfinite(c2) and isfinite(c3) else -1.0)
+            else:
+                n2 = sum(c * c for c in q) if all(math.isfinite(c) for c in q) else -1.0
             if not (0.81 < n2 < 1.21):
                 self.messages_rejected += 1
                 log.warning("SET_ATTITUDE_TARGET rejected: quaternion %r not unit", q)

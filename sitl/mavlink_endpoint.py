@@ -53,9 +53,11 @@ only such sources, so a forged sender cannot redirect the telemetry).
 from __future__ import annotations
 
 import collections
+import heapq
 import logging
 import math
 from collections.abc import Callable
+from operator import attrgetter
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -123,10 +125,13 @@ _FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # "v1.15.0 release
 _NAN = math.nan
 
 
+_EAST_RADIUS_M = EARTH_RADIUS_M * math.cos(math.radians(ORIGIN_LAT_DEG))  # of the origin's parallel
+
+
 def ned_to_geodetic(n: float, e: float, d: float) -> tuple[float, float, float]:
     """Local NED (m) -> (lat deg, lon deg, alt m AMSL), equirectangular about the origin."""
     lat = ORIGIN_LAT_DEG + math.degrees(n / EARTH_RADIUS_M)
-    lon = ORIGIN_LON_DEG + math.degrees(e / (EARTH_RADIUS_M * math.cos(math.radians(ORIGIN_LAT_DEG))))
+    lon = ORIGIN_LON_DEG + math.degrees(e / _EAST_RADIUS_M)
     return lat, lon, ORIGIN_ALT_M - d
 
 
@@ -136,10 +141,23 @@ def _geodetic_to_ned(lat: float, lon: float, alt: float) -> tuple[float, float, 
     return n, e, ORIGIN_ALT_M - alt
 
 
+def _message_builder(cls: type, args: Callable[[], tuple]) -> Callable[[], Any]:
+    """Builder of the message ``cls(*args())``."""
+    return lambda: cls(*args())
+
+
+def _cms(x: float) -> int:
+    """m/s -> cm/s, int16 saturated (GLOBAL_POSITION_INT)."""
+    return max(-32768, min(32767, int(round(x * 100))))
+
+
 def _rot_to_body(q, v):
     """R(q)^T v: a NED vector in body FRD."""
     p = q_mul(q_mul(q_conj(q), (0.0, v[0], v[1], v[2])), q)
     return (p[1], p[2], p[3])
+
+
+_MSG_ID = attrgetter("msg_id")
 
 
 class _Stream:
@@ -178,6 +196,8 @@ class Port:
         self.default_rates_hz = dict(defaults)
         self._streams: dict[int, _Stream] = {}
         self._active: list[_Stream] = []
+        # heap of (due_us, msg_id, stream) over _active: _emit visits only the streams that are due
+        self._schedule: list[tuple[int, int, _Stream]] = []
         self._next_due_us = 0
         for mid, hz in defaults.items():
             self._configure(mid, hz, 0)
@@ -216,8 +236,14 @@ class Port:
         else:
             hz = min(hz, MAX_STREAM_RATE_HZ)
             self._streams[msg_id] = _Stream(msg_id, max(1, int(round(1e6 / hz))), now_us)
-        self._active = sorted(self._streams.values(), key=lambda s: s.msg_id)
+        self._active = sorted(self._streams.values(), key=_MSG_ID)
+        self._rebuild_schedule()
         self._next_due_us = now_us
+
+    def _rebuild_schedule(self) -> None:
+        sched = [(st.due_us, st.msg_id, st) for st in self._active]
+        heapq.heapify(sched)
+        self._schedule = sched
 
     def send(self, msg) -> None:
         fn = self._receiver
@@ -228,6 +254,21 @@ class Port:
         tx.seq = (tx.seq + 1) & 0xFF
         if self.signing is not None:
             buf = self.signing.sign_frame(buf, msg.crc_extra)
+        self._transmit(fn, buf)
+
+    def send_args(self, cls: type, args: tuple) -> None:
+        """``send(cls(*args))`` without building the message object (same bytes)."""
+        fn = self._receiver
+        if fn is None:
+            return
+        tx = self._tx
+        buf = self._enc.frame_args(cls, args, tx.seq, tx)
+        tx.seq = (tx.seq + 1) & 0xFF
+        if self.signing is not None:
+            buf = self.signing.sign_frame(buf, cls.crc_extra)
+        self._transmit(fn, buf)
+
+    def _transmit(self, fn: Callable[[bytes], None], buf: bytes) -> None:
         self.stats["tx"] += 1
         try:
             fn(buf)
@@ -307,20 +348,37 @@ class Port:
     def _emit(self, now_us: int) -> None:
         if now_us < self._next_due_us:
             return
-        builders = self._ep._builders
-        nxt = now_us + 10_000_000
-        for st in self._active:
-            if now_us >= st.due_us:
-                if self._receiver is not None:
-                    b = builders.get(st.msg_id)
+        # the due streams, sent in message-id order (as a walk over _active would send them)
+        sched = self._schedule
+        heappop, heappush = heapq.heappop, heapq.heappush
+        due = []
+        while sched and sched[0][0] <= now_us:
+            due.append(heappop(sched)[2])
+        if len(due) > 1:
+            due.sort(key=_MSG_ID)
+        ep = self._ep
+        builders, arg_builders = ep._builders, ep._arg_builders
+        for st in due:
+            mid = st.msg_id
+            if self._receiver is not None:
+                ab = arg_builders.get(mid)
+                if ab is not None:
+                    self.send_args(ab[0], ab[1]())
+                else:
+                    b = builders.get(mid)
                     msg = b() if b is not None else None
                     if msg is not None:
                         self.send(msg)
-                st.due_us += st.interval_us
-                if st.due_us <= now_us:
-                    st.due_us = now_us + st.interval_us
-            if st.due_us < nxt:
-                nxt = st.due_us
+            st.due_us += st.interval_us
+            if st.due_us <= now_us:
+                st.due_us = now_us + st.interval_us
+            heappush(sched, (st.due_us, mid, st))
+        if self._schedule is not sched:  # streams reconfigured from inside a receiver
+            self._rebuild_schedule()
+            sched = self._schedule
+        nxt = now_us + 10_000_000
+        if sched and sched[0][0] < nxt:
+            nxt = sched[0][0]
         self._next_due_us = nxt
 
     def _emit_params(self) -> None:
@@ -348,26 +406,36 @@ class MavlinkEndpoint:
         self._heartbeat_now = False
         self._signing: tuple | None = None
         self._statustext_queue: list[tuple[int, str]] = []
+        # streams built as constructor arguments: msg id -> (message class, args builder). The
+        # stream path frames the arguments directly (Port.send_args); build() makes the message.
+        self._arg_builders: dict[int, tuple[type, Callable[[], tuple]]] = {
+            M.MAVLINK_MSG_ID_SYS_STATUS: (M.MAVLink_sys_status_message, self._sys_status_args),
+            M.MAVLINK_MSG_ID_GPS_RAW_INT: (M.MAVLink_gps_raw_int_message, self._gps_raw_int_args),
+            M.MAVLINK_MSG_ID_ATTITUDE: (M.MAVLink_attitude_message, self._attitude_args),
+            M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: (M.MAVLink_attitude_quaternion_message,
+                                                   self._attitude_quaternion_args),
+            M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: (M.MAVLink_local_position_ned_message,
+                                                  self._local_position_ned_args),
+            M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: (M.MAVLink_global_position_int_message,
+                                                   self._global_position_int_args),
+            M.MAVLINK_MSG_ID_ATTITUDE_TARGET: (M.MAVLink_attitude_target_message, self._attitude_target_args),
+            M.MAVLINK_MSG_ID_VFR_HUD: (M.MAVLink_vfr_hud_message, self._vfr_hud_args),
+            M.MAVLINK_MSG_ID_HIGHRES_IMU: (M.MAVLink_highres_imu_message, self._highres_imu_args),
+            M.MAVLINK_MSG_ID_DISTANCE_SENSOR: (M.MAVLink_distance_sensor_message, self._distance_sensor_args),
+            M.MAVLINK_MSG_ID_ALTITUDE: (M.MAVLink_altitude_message, self._altitude_args),
+            M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: (M.MAVLink_extended_sys_state_message,
+                                                  self._extended_sys_state_args),
+            M.MAVLINK_MSG_ID_ODOMETRY: (M.MAVLink_odometry_message, self._odometry_args),
+        }
         self._builders: dict[int, Callable[[], Any]] = {
             M.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
-            M.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
             M.MAVLINK_MSG_ID_SYSTEM_TIME: self._system_time,
-            M.MAVLINK_MSG_ID_GPS_RAW_INT: self._gps_raw_int,
-            M.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
-            M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._attitude_quaternion,
-            M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position_ned,
-            M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position_int,
-            M.MAVLINK_MSG_ID_ATTITUDE_TARGET: self._attitude_target,
-            M.MAVLINK_MSG_ID_VFR_HUD: self._vfr_hud,
-            M.MAVLINK_MSG_ID_HIGHRES_IMU: self._highres_imu,
-            M.MAVLINK_MSG_ID_DISTANCE_SENSOR: self._distance_sensor,
-            M.MAVLINK_MSG_ID_ALTITUDE: self._altitude,
             M.MAVLINK_MSG_ID_BATTERY_STATUS: self._battery_status,
             M.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
-            M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
-            M.MAVLINK_MSG_ID_ODOMETRY: self._odometry,
             M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
         }
+        self._builders.update((mid, _message_builder(cls, args))
+                              for mid, (cls, args) in self._arg_builders.items())
         self._handlers: dict[int, Callable[[Port, Any], None]] = {
             M.MAVLINK_MSG_ID_HEARTBEAT: self._on_heartbeat,
             M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET: self._on_set_attitude_target,
@@ -480,12 +548,12 @@ class MavlinkEndpoint:
         return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, c.base_mode,
                                            c.custom_mode, c.system_status, 3)
 
-    def _sys_status(self):
+    def _sys_status_args(self) -> tuple:
         c = self.ctx.commander
         health = _SENSORS | (_PREARM if c.armable else 0)
         v_mv, cur_ca, rem = self._battery()
-        return M.MAVLink_sys_status_message(_SENSORS | _PREARM, _SENSORS | _PREARM, health, 250,
-                                            v_mv, cur_ca, rem, 0, 0, 0, 0, 0, 0)
+        return (_SENSORS | _PREARM, _SENSORS | _PREARM, health, 250, v_mv, cur_ca, rem, 0, 0, 0, 0, 0, 0,
+                0, 0, 0)  # (the extended sensor bits: the constructor's defaults)
 
     def _battery(self) -> tuple[int, int, int]:
         p, c = self.ctx.params, self.ctx.commander
@@ -500,71 +568,61 @@ class MavlinkEndpoint:
     def _system_time(self):
         return M.MAVLink_system_time_message(EPOCH_US + self.ctx.t_us, self._tboot_ms())
 
-    def _gps_raw_int(self):
+    def _gps_raw_int_args(self) -> tuple:
         e = self.ctx.est
         lat, lon, alt = ned_to_geodetic(*e.pos)
         vn, ve = e.vel[0], e.vel[1]
         cog = int(math.degrees(math.atan2(ve, vn)) % 360.0 * 100) % 36000
-        return M.MAVLink_gps_raw_int_message(self.ctx.est_t_us, 3, int(lat * 1e7), int(lon * 1e7),
-                                             int(alt * 1000), 70, 100, int(math.hypot(vn, ve) * 100),
-                                             cog, 14, int(alt * 1000), 500, 800, 200, 0, 0)
+        return (self.ctx.est_t_us, 3, int(lat * 1e7), int(lon * 1e7), int(alt * 1000), 70, 100,
+                int(math.hypot(vn, ve) * 100), cog, 14, int(alt * 1000), 500, 800, 200, 0, 0)
 
-    def _attitude(self):
+    def _attitude_args(self) -> tuple:
         e = self.ctx.est
         r, p, y = e.euler
         w = self.ctx.rate_ctrl.rate
-        return M.MAVLink_attitude_message(self._sample_ms(), r, p, y, w[0], w[1], w[2])
+        return (self._sample_ms(), r, p, y, w[0], w[1], w[2])
 
-    def _attitude_quaternion(self):
+    def _attitude_quaternion_args(self) -> tuple:
         q = self.ctx.est.q
         w = self.ctx.rate_ctrl.rate
-        return M.MAVLink_attitude_quaternion_message(self._sample_ms(), q[0], q[1], q[2], q[3],
-                                                     w[0], w[1], w[2])
+        return (self._sample_ms(), q[0], q[1], q[2], q[3], w[0], w[1], w[2], (0, 0, 0, 0))
 
-    def _local_position_ned(self):
+    def _local_position_ned_args(self) -> tuple:
         e = self.ctx.est
         p, v = e.pos, e.vel
-        return M.MAVLink_local_position_ned_message(self._sample_ms(), p[0], p[1], p[2], v[0], v[1], v[2])
+        return (self._sample_ms(), p[0], p[1], p[2], v[0], v[1], v[2])
 
-    def _global_position_int(self):
+    def _global_position_int_args(self) -> tuple:
         e = self.ctx.est
         p, v = e.pos, e.vel
         lat, lon, alt = ned_to_geodetic(*p)
         home_d = self.ctx.commander.home_ned_m[2]
         hdg = int(math.degrees(e.yaw) % 360.0 * 100) % 36000
+        return (self._sample_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+                int(round((home_d - p[2]) * 1000)), _cms(v[0]), _cms(v[1]), _cms(v[2]), hdg)
 
-        def cms(x: float) -> int:
-            return max(-32768, min(32767, int(round(x * 100))))
-
-        return M.MAVLink_global_position_int_message(self._sample_ms(), int(round(lat * 1e7)),
-                                                     int(round(lon * 1e7)), int(round(alt * 1000)),
-                                                     int(round((home_d - p[2]) * 1000)), cms(v[0]),
-                                                     cms(v[1]), cms(v[2]), hdg)
-
-    def _attitude_target(self):
+    def _attitude_target_args(self) -> tuple:
         c = self.ctx.commander
         q = c.att_sp_q
         sp = self.ctx.rate_ctrl.rate_sp
-        return M.MAVLink_attitude_target_message(self._tboot_ms(), 0, q, sp[0], sp[1], sp[2],
-                                                 c.thrust_sp)
+        return (self._tboot_ms(), 0, q, sp[0], sp[1], sp[2], c.thrust_sp)
 
-    def _vfr_hud(self):
+    def _vfr_hud_args(self) -> tuple:
         e, c = self.ctx.est, self.ctx.commander
         hdg = int(math.degrees(e.yaw) % 360.0) % 360
         gs = math.hypot(e.vel[0], e.vel[1])
-        return M.MAVLink_vfr_hud_message(gs, gs, hdg, int(round(c.thrust_sp * 100)),
-                                         ORIGIN_ALT_M - e.pos[2], -e.vel[2])
+        return (gs, gs, hdg, int(round(c.thrust_sp * 100)), ORIGIN_ALT_M - e.pos[2], -e.vel[2])
 
-    def _highres_imu(self):
+    def _highres_imu_args(self) -> tuple:
         e = self.ctx.est
         a, g = e.acc, e.gyro
         mag = _rot_to_body(e.q, _MAG_NED_GAUSS)
         alt = ORIGIN_ALT_M - e.pos[2]
         press = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
-        return M.MAVLink_highres_imu_message(self.ctx.est_t_us, a[0], a[1], a[2], g[0], g[1], g[2],
-                                             mag[0], mag[1], mag[2], press, 0.0, alt, 25.0, 0x1FFF, 0)
+        return (self.ctx.est_t_us, a[0], a[1], a[2], g[0], g[1], g[2], mag[0], mag[1], mag[2], press,
+                0.0, alt, 25.0, 0x1FFF, 0)
 
-    def _distance_sensor(self):
+    def _distance_sensor_args(self) -> tuple:
         e = self.ctx.est
         lo, hi = self.ctx.range_limits_m
         lo_cm, hi_cm = int(round(lo * 100)), int(round(hi * 100))
@@ -573,18 +631,15 @@ class MavlinkEndpoint:
             cur, quality = max(0, min(65535, int(round(r * 100)))), 100
         else:
             cur, quality = hi_cm + 1, 0
-        return M.MAVLink_distance_sensor_message(self._sample_ms(), lo_cm, hi_cm, cur,
-                                                 M.MAV_DISTANCE_SENSOR_LASER, 0,
-                                                 M.MAV_SENSOR_ROTATION_PITCH_270, 0, 0.05, 0.05,
-                                                 (0.0, 0.0, 0.0, 0.0), quality)
+        return (self._sample_ms(), lo_cm, hi_cm, cur, M.MAV_DISTANCE_SENSOR_LASER, 0,
+                M.MAV_SENSOR_ROTATION_PITCH_270, 0, 0.05, 0.05, (0.0, 0.0, 0.0, 0.0), quality)
 
-    def _altitude(self):
+    def _altitude_args(self) -> tuple:
         e, c = self.ctx.est, self.ctx.commander
         amsl = ORIGIN_ALT_M - e.pos[2]
         r = e.range_m
         terrain = amsl - r if r == r else _NAN
-        return M.MAVLink_altitude_message(self.ctx.est_t_us, amsl, amsl, -e.pos[2],
-                                          c.home_ned_m[2] - e.pos[2], terrain, r)
+        return (self.ctx.est_t_us, amsl, amsl, -e.pos[2], c.home_ned_m[2] - e.pos[2], terrain, r)
 
     def _battery_status(self):
         v_mv, cur_ca, rem = self._battery()
@@ -603,19 +658,18 @@ class MavlinkEndpoint:
                                                int(round(alt * 1000)), h[0], h[1], h[2],
                                                (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0, self.ctx.t_us)
 
-    def _extended_sys_state(self):
-        return M.MAVLink_extended_sys_state_message(M.MAV_VTOL_STATE_UNDEFINED,
-                                                    int(self.ctx.commander.landed_state))
+    def _extended_sys_state_args(self) -> tuple:
+        return (M.MAV_VTOL_STATE_UNDEFINED, int(self.ctx.commander.landed_state))
 
-    def _odometry(self):
+    def _odometry_args(self) -> tuple:
         e = self.ctx.est
         p, q = e.pos, e.q
         vb = _rot_to_body(q, e.vel)
         w = self.ctx.rate_ctrl.rate
         cov = [_NAN] + [0.0] * 20
-        return M.MAVLink_odometry_message(self.ctx.est_t_us, M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD,
-                                          p[0], p[1], p[2], q, vb[0], vb[1], vb[2], w[0], w[1], w[2],
-                                          cov, cov, 0, M.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100)
+        return (self.ctx.est_t_us, M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD,
+                p[0], p[1], p[2], q, vb[0], vb[1], vb[2], w[0], w[1], w[2],
+                cov, cov, 0, M.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100)
 
     def _autopilot_version(self):
         return M.MAVLink_autopilot_version_message(_CAPABILITIES, _FLIGHT_SW_VERSION,

@@ -9,6 +9,8 @@ sends ~600 frames and parses ~250 per simulated second. Here:
   The payload arguments come from the message class's field metadata; the first frame of every
   class is checked against pymavlink's own ``pack`` and a class that differs (a field stored
   differently) keeps using ``pack`` -- so the bytes are always pymavlink's. ``msg`` is not modified.
+  ``frame_args(cls, args, seq)`` is the frame of ``cls(*args)`` without building that object (the
+  SITL's streams: a pymavlink message costs more to build than to frame), checked the same way.
 * :func:`split_frames` + :class:`FrameDecoder` -- a chunk made only of complete, CRC-valid MAVLink 2
   frames of known messages is decoded to exactly the objects ``MAVLink.decode`` would build (same
   class, fields, ``_header``, ``_msgbuf``, ``_payload``, ``_crc``); anything else (garbage, a partial
@@ -18,8 +20,9 @@ sends ~600 frames and parses ~250 per simulated second. Here:
 from __future__ import annotations
 
 import copy
+import inspect
 import struct
-from operator import attrgetter
+from operator import attrgetter, itemgetter
 from types import ModuleType
 from typing import Any, Callable
 
@@ -49,38 +52,91 @@ def _crc_fn(dialect: ModuleType) -> Callable[[Any, int], int]:
     return slow
 
 
-def _args_getter(cls) -> Callable[[Any], tuple] | None:
-    """Function msg -> the positional arguments of ``cls.unpacker.pack`` in the generated ``pack``."""
+def _wire_fields(cls) -> list[tuple[int, str, int]] | None:
+    """Per field in wire order (``cls.unpacker`` order): (index in ``cls.fieldnames``, name,
+    array length or 0, or -1 for a char field); None if the metadata does not line up."""
     names = list(cls.fieldnames)
     types = list(cls.fieldtypes)           # indexed like fieldnames
     alen = list(cls.array_lengths)         # indexed like ordered_fieldnames (wire order)
-    parts: list[tuple[str, int]] = []  # (attribute, array length or 0)
+    out = []
     for j, name in enumerate(cls.ordered_fieldnames):
         try:
             i = names.index(name)
         except ValueError:
             return None
         n = alen[j] if j < len(alen) else 0
-        if types[i] == "char":
-            parts.append(("_" + name + "_raw", -1))   # generated code packs the raw bytes
-        else:
-            parts.append((name, n))
-    if all(n <= 0 for _a, n in parts):
-        get = attrgetter(*[a for a, _n in parts])
+        out.append((i, name, -1 if types[i] == "char" else n))
+    return out
+
+
+def _gather(parts: list[tuple[Any, int]], make: Callable[..., Callable[[Any], Any]]
+            ) -> Callable[[Any], tuple]:
+    """Function x -> tuple of the values of ``parts`` (key, array length or <= 0 for a scalar),
+    arrays flattened to their first n items, read with ``make(*keys)`` (attrgetter / itemgetter)."""
+    if all(n <= 0 for _k, n in parts):
+        get = make(*[k for k, _n in parts])
         if len(parts) == 1:
             return lambda m: (get(m),)
         return get
 
+    # runs of scalars read by one getter (always a tuple: a 1-key run reads as a 1-tuple)
+    segs: list[tuple[Callable[[Any], Any], int]] = []  # (getter, array length or 0 = a scalar run)
+    run: list[Any] = []
+    end = object()
+    for key, n in parts + [(end, 1)]:
+        if n <= 0:
+            run.append(key)
+            continue
+        if run:
+            segs.append((make(*run) if len(run) > 1 else (lambda m, _g=make(run[0]): (_g(m),)), 0))
+            run = []
+        if key is not end:
+            segs.append((make(key), n))
+
     def getter(m) -> tuple:
         out: list = []
-        for attr, n in parts:
-            v = getattr(m, attr)
-            if n > 0:
-                out.extend(v[k] for k in range(n))
+        for get, n in segs:
+            v = get(m)
+            if n == 0:
+                out.extend(v)
+            elif (type(v) is list or type(v) is tuple) and len(v) >= n:
+                out.extend(v[:n])  # = v[0], ..., v[n - 1]
             else:
-                out.append(v)
+                out.extend(v[k] for k in range(n))
         return tuple(out)
     return getter
+
+
+def _args_getter(cls) -> Callable[[Any], tuple] | None:
+    """Function msg -> the positional arguments of ``cls.unpacker.pack`` in the generated ``pack``."""
+    fields = _wire_fields(cls)
+    if fields is None:
+        return None
+    # the generated code packs a char field's raw bytes
+    return _gather([("_" + name + "_raw", -1) if n < 0 else (name, n) for _i, name, n in fields],
+                   attrgetter)
+
+
+def _ctor_args_getter(cls, nargs: int) -> Callable[[tuple], tuple] | None:
+    """Function args -> the arguments of ``cls.unpacker.pack`` for the message ``cls(*args)``:
+    the generated ``__init__`` takes the fields in ``fieldnames`` order and stores each unchanged
+    (None for classes with a char field). Fewer than all ``nargs``: the rest are the defaults."""
+    fields = _wire_fields(cls)
+    if fields is None or any(n < 0 for _i, _name, n in fields):
+        return None
+    try:
+        params = list(inspect.signature(cls.__init__).parameters.values())[1:]
+    except (TypeError, ValueError):
+        return None
+    if [p.name for p in params] != list(cls.fieldnames):
+        return None
+    get = _gather([(i, n) for i, _name, n in fields], itemgetter)
+    if nargs >= len(params):
+        return get
+    tail = tuple(p.default for p in params[nargs:])
+    if any(d is inspect.Parameter.empty for d in tail):
+        return None
+    return lambda args: get(args + tail if len(args) == nargs else args)
 
 
 class FrameEncoder:
@@ -93,6 +149,8 @@ class FrameEncoder:
         self._crc = _crc_fn(dialect)
         # cls -> (args getter, unpacker.pack, msg id, CRC_EXTRA byte) or None (use msg.pack)
         self._specs: dict[type, tuple | None] = {}
+        # the same for frame_args (getter of the constructor arguments) or None (build the message)
+        self._arg_specs: dict[type, tuple | None] = {}
 
     def _spec(self, msg) -> tuple | None:
         cls = type(msg)
@@ -119,6 +177,38 @@ class FrameEncoder:
         body = _HDR_V2.pack(_STX_V2, len(p), 0, 0, seq, self.srcSystem, self.srcComponent,
                             mid & 0xFFFF, mid >> 16) + p
         return body + _CRC.pack(self._crc(extra, self._crc(body[1:], 0xFFFF)))
+
+    def _arg_spec(self, cls, args: tuple) -> tuple | None:
+        spec = None
+        get = _ctor_args_getter(cls, len(args)) if isinstance(getattr(cls, "unpacker", None),
+                                                              struct.Struct) else None
+        if get is not None:
+            spec = (get, cls.unpacker.pack, cls.id, bytes((cls.crc_extra,)))
+            try:
+                ref = self._dialect.MAVLink(None, srcSystem=self.srcSystem, srcComponent=self.srcComponent)
+                ref.seq = 7
+                if cls(*args).pack(ref) != self._build(spec, args, 7):
+                    spec = None
+            except Exception:
+                spec = None
+        self._arg_specs[cls] = spec
+        return spec
+
+    def frame_args(self, cls, args: tuple, seq: int, fallback_mav=None) -> bytes:
+        """``frame(cls(*args), seq, fallback_mav)`` without building the message object (``args``:
+        the constructor's positional arguments, the fields in ``fieldnames`` order; omitted trailing
+        ones take the constructor's defaults). Checked like :meth:`frame`: the first frame of every
+        class against pymavlink's ``pack``; a class that differs builds the message."""
+        try:
+            spec = self._arg_specs[cls]
+        except KeyError:
+            spec = self._arg_spec(cls, args)
+        if spec is not None:
+            try:
+                return self._build(spec, args, seq)
+            except IndexError:  # fewer arguments than the class was checked with
+                pass
+        return self.frame(cls(*args), seq, fallback_mav)
 
     def frame(self, msg, seq: int, fallback_mav=None) -> bytes:
         """The frame of ``msg`` with sequence number ``seq`` (``fallback_mav.pack`` path if needed)."""
@@ -173,8 +263,10 @@ class FrameDecoder:
         order_map, len_map = cls.orders, cls.lengths
         simple = sum(len_map) == len(len_map)
         strings = [i for i, t in enumerate(cls.fieldtypes) if t == "char"]
+        # per field in declaration order: (index of its first value in the unpacked tuple, count)
+        fields = tuple((sum(len_map[:order]), len_map[order]) for order in order_map)
         spec = (cls, cls.unpacker, cls.unpacker.size, bytes((cls.crc_extra,)), simple,
-                tuple(order_map), tuple(len_map), bool(strings))
+                tuple(order_map), fields, bool(strings))
         self._specs[msg_id] = spec
         return spec
 
@@ -187,7 +279,7 @@ class FrameDecoder:
             spec = self._spec(msg_id)
             if spec is None:
                 return None
-        cls, unpacker, csize, extra, simple, order_map, len_map, has_str = spec
+        cls, unpacker, csize, extra, simple, order_map, fields, has_str = spec
         sig = _SIG_LEN if incompat & _IFLAG_SIGNED else 0
         end = len(msgbuf) - 2 - sig
         if mlen != end - 10:
@@ -203,9 +295,7 @@ class FrameDecoder:
             tlist = [t[o] for o in order_map]
         else:
             tlist = []
-            for order in order_map:
-                L = len_map[order]
-                tip = sum(len_map[:order])
+            for tip, L in fields:
                 field = t[tip]
                 if L == 1 or isinstance(field, bytes):
                     tlist.append(field)

@@ -234,6 +234,8 @@ class Plant:
         self._n0, self._e0 = w.landing_point_ne_m
         self._d0 = w.patch_down_offset_m
         self._hn, self._he = w.patch_half_size_m
+        # broad-phase box of the CoM: half size + reach (-(hn + reach) is exactly -hn - reach)
+        self._bp_n, self._bp_e = self._hn + self._reach, self._he + self._reach
         self._gn, self._ge = w.plane_gradient
         self._gnorm = math.hypot(self._gn, self._ge)
         self._pn_up = w.plane_normal_ned
@@ -407,17 +409,22 @@ class Plant:
         else:
             wmax, wmin = self._wmax, self._wmin
             ws = []
+            # cache only plain floats without NaN (== is then exact identity of the values)
+            cacheable = True
             for c in cmd:
-                c = float(c)
+                if type(c) is not float:
+                    cacheable = False
+                    c = float(c)
                 if not c > 0.0:  # also NaN
+                    if c != c:
+                        cacheable = False
                     c = 0.0
                 elif c > 1.0:
                     c = 1.0
                 wc = wmax * math.sqrt(c)
                 ws.append(wc if wc > wmin else wmin)
             w0, w1, w2, w3 = self._w_cmd = ws
-            # cache only plain floats without NaN (== is then exact identity of the values)
-            self._cmd_cached = cmd if all(type(c) is float and c == c for c in cmd) else None
+            self._cmd_cached = cmd if cacheable else None
         if dt_s <= self._max_sub:
             n = 1
             h = dt_s
@@ -475,12 +482,14 @@ class Plant:
         de = pe - self._e0
         reach = self._reach
         on_plane = False
-        if -self._hn - reach <= dn <= self._hn + reach and -self._he - reach <= de <= self._he + reach:
+        bn, be = self._bp_n, self._bp_e
+        if -bn <= dn <= bn and -be <= de <= be:
             plane = self._d0 + self._gn * dn + self._ge * de
             top = plane - self._gnorm * reach
             if top > 0.0:
                 top = 0.0
-            if -self._hn <= dn <= self._hn and -self._he <= de <= self._he and plane < 0.0:
+            hn, he = self._hn, self._he
+            if -hn <= dn <= hn and -he <= de <= he and plane < 0.0:
                 sd = plane
                 on_plane = True
             else:
@@ -500,9 +509,10 @@ class Plant:
                     ge = 1.0 / (1.0 - r4 * r4)
         kt = self._kt * ge
         thrust = kt * (s0 + s1 + s2 + s3)
-        lx, ly = self._tau_x_lever, self._tau_y_lever
-        tx += kt * (lx[0] * s0 + lx[1] * s1 + lx[2] * s2 + lx[3] * s3)
-        ty += kt * (ly[0] * s0 + ly[1] * s1 + ly[2] * s2 + ly[3] * s3)
+        lx0, lx1, lx2, lx3 = self._tau_x_lever
+        ly0, ly1, ly2, ly3 = self._tau_y_lever
+        tx += kt * (lx0 * s0 + lx1 * s1 + lx2 * s2 + lx3 * s3)
+        ty += kt * (ly0 * s0 + ly1 * s1 + ly2 * s2 + ly3 * s3)
         tz += self._kq * (s0 + s2 - s1 - s3)
         # aerodynamic drag on the air-relative velocity + thrust -> NED force
         rn, re, rd = vn - an, ve - ae, vd - ad
@@ -579,9 +589,10 @@ class Plant:
             fpn, fpe, fpd = pn + on, pe + oe, pd + od
             # surface under the point (inline of _surface_at)
             dn, de = fpn - n0, fpe - e0
-            if -hn <= dn <= hn and -he <= de <= he and d0 + gn * dn + ge * de < 0.0:
+            sp = d0 + gn * dn + ge * de if -hn <= dn <= hn and -he <= de <= he else 0.0
+            if sp < 0.0:  # on the plane (0.0 outside the patch: the ground)
                 nn, ne, nd = pnn, pne, pnd
-                pen = -nd * (fpd - (d0 + gn * dn + ge * de))
+                pen = -nd * (fpd - sp)
             else:
                 nn, ne, nd = 0.0, 0.0, -1.0
                 pen = fpd
@@ -727,9 +738,10 @@ class Plant:
         snap = self._delay.get(self.t_s) if self._latency > 0 else self._snapshot()
         _t, pn, pe, pd, _vn, _ve, _vd, qw, qx, qy, qz = snap[:11]
         r = rotmat_from_quat(qw, qx, qy, qz)
+        r11, r12, r13, r21, r22, r23, r31, r32, r33 = r
         bx, by, bz = self._rf
-        on = pn + r[0] * bx + r[1] * by + r[2] * bz
-        oe = pe + r[3] * bx + r[4] * by + r[5] * bz
-        od = pd + r[6] * bx + r[7] * by + r[8] * bz
-        rng_true = self.world._raycast(on, oe, od, r[2], r[5], r[8])
-        return self._sensors.values(snap, rng_true)
+        on = pn + r11 * bx + r12 * by + r13 * bz
+        oe = pe + r21 * bx + r22 * by + r23 * bz
+        od = pd + r31 * bx + r32 * by + r33 * bz
+        rng_true = self.world._raycast(on, oe, od, r13, r23, r33)
+        return self._sensors.values(snap, rng_true, r)

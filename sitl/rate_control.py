@@ -232,24 +232,26 @@ class RateController:
     def update(self, sp_roll: float, sp_pitch: float, sp_yaw: float, armed: bool,
                landed: bool) -> list[float]:
         """One tick after :meth:`filter_gyro`: setpoint (rad/s, NaN = hold) -> normalised torque."""
-        rate, acc = self.rate, self.ang_acc
-        sp = [sp_roll, sp_pitch, sp_yaw]
-        out = [0.0, 0.0, 0.0]
+        r0, r1, r2 = self.rate
+        a0, a1, a2 = self.ang_acc
+        # NaN: hold the measured rate
+        s0 = sp_roll if sp_roll == sp_roll else r0
+        s1 = sp_pitch if sp_pitch == sp_pitch else r1
+        s2 = sp_yaw if sp_yaw == sp_yaw else r2
         integ = self.integral
         if not armed:
             integ[0] = integ[1] = integ[2] = 0.0
-        p, ki, kd, ff, lim, dt = self._p, self._i, self._d, self._ff, self._lim, self.dt_s
-        learn = armed and not landed
-        sat_pos, sat_neg = self.sat_pos, self.sat_neg
-        inf = math.inf
-        for i in range(3):
-            s = sp[i]
-            if s != s:  # NaN: hold the measured rate
-                s = rate[i]
-                sp[i] = s
-            e = s - rate[i]
-            out[i] = p[i] * e + integ[i] - kd[i] * acc[i] + ff[i] * s
-            if learn:
+        e0, e1, e2 = s0 - r0, s1 - r1, s2 - r2
+        p, kd, ff = self._p, self._d, self._ff
+        # (each axis's output uses its integral before this tick's update, as PX4)
+        out = [p[0] * e0 + integ[0] - kd[0] * a0 + ff[0] * s0,
+               p[1] * e1 + integ[1] - kd[1] * a1 + ff[1] * s1,
+               p[2] * e2 + integ[2] - kd[2] * a2 + ff[2] * s2]
+        if armed and not landed:
+            ki, lim, dt = self._i, self._lim, self.dt_s
+            sat_pos, sat_neg = self.sat_pos, self.sat_neg
+            inf = math.inf
+            for i, e in enumerate((e0, e1, e2)):
                 if sat_pos[i] and e > 0.0:
                     e = 0.0
                 elif sat_neg[i] and e < 0.0:
@@ -262,6 +264,7 @@ class RateController:
                 if v == v and v != inf and v != -inf:
                     li = lim[i]
                     integ[i] = li if v > li else (-li if v < -li else v)
+        sp = [s0, s1, s2]
         self._yaw_out += self._yaw_alpha * (out[2] - self._yaw_out)
         if not armed:
             self._yaw_out = 0.0
@@ -305,6 +308,7 @@ class Allocator:
         eff = np.linalg.pinv(mix)  # normalised controls achieved per motor command
         self.mix = tuple(tuple(float(v) for v in row) for row in mix)
         self._eff = tuple(tuple(float(v) for v in row) for row in eff)
+        self._eff_rpy = self._eff[:3]  # rows of the roll, pitch and yaw torques achieved
         self._col = [tuple(self.mix[m][a] for m in range(4)) for a in range(4)]
         self.thr_mdl_fac = float(thr_mdl_fac)
         self.motors = [0.0, 0.0, 0.0, 0.0]
@@ -355,21 +359,21 @@ class Allocator:
         s1 = m1[0] * u_roll + m1[1] * u_pitch + m1[3] * thrust
         s2 = m2[0] * u_roll + m2[1] * u_pitch + m2[3] * thrust
         s3 = m3[0] * u_roll + m3[1] * u_pitch + m3[3] * thrust
-        sp = [s0, s1, s2, s3]
         if min(s0, s1, s2, s3) < 0.0 or max(s0, s1, s2, s3) > 1.0:
+            sp = [s0, s1, s2, s3]
             col = self._col
             self._desat(sp, col[3], reduce_only=True)  # thrust: only ever reduced
             self._desat(sp, col[0])
             self._desat(sp, col[1])
+            s0, s1, s2, s3 = sp
         yaw = self._col[2]
-        s0, s1, s2, s3 = sp
         s0 += yaw[0] * u_yaw
         s1 += yaw[1] * u_yaw
         s2 += yaw[2] * u_yaw
         s3 += yaw[3] * u_yaw
-        sp = [s0, s1, s2, s3]
         if min(s0, s1, s2, s3) < 0.0 or max(s0, s1, s2, s3) > 1.0:
             # yaw: reduced first, with a headroom above 1 so that some yaw survives at full thrust
+            sp = [s0, s1, s2, s3]
             g = self._gain_margin(yaw, sp)
             for i in range(4):
                 sp[i] += g * yaw[i]
@@ -377,23 +381,21 @@ class Allocator:
             for i in range(4):
                 sp[i] += g * yaw[i]
             self._desat(sp, self._col[3], reduce_only=True)
-        s0, s1, s2, s3 = sp
+            s0, s1, s2, s3 = sp
         s0 = 0.0 if s0 < 0.0 else (1.0 if s0 > 1.0 else s0)
         s1 = 0.0 if s1 < 0.0 else (1.0 if s1 > 1.0 else s1)
         s2 = 0.0 if s2 < 0.0 else (1.0 if s2 > 1.0 else s2)
         s3 = 0.0 if s3 < 0.0 else (1.0 if s3 > 1.0 else s3)
         sp = [s0, s1, s2, s3]
         # achieved normalised torque -> saturation flags for the rate integrators
-        e = self._eff
+        (e00, e01, e02, e03), (e10, e11, e12, e13), (e20, e21, e22, e23) = self._eff_rpy
+        un0 = u_roll - (e00 * s0 + e01 * s1 + e02 * s2 + e03 * s3)
+        un1 = u_pitch - (e10 * s0 + e11 * s1 + e12 * s2 + e13 * s3)
+        un2 = u_yaw - (e20 * s0 + e21 * s1 + e22 * s2 + e23 * s3)
         un_l, sat_pos, sat_neg = self.unallocated, self.sat_pos, self.sat_neg
-        want = (u_roll, u_pitch, u_yaw)
-        for a in range(3):
-            row = e[a]
-            got = row[0] * s0 + row[1] * s1 + row[2] * s2 + row[3] * s3
-            un = want[a] - got
-            un_l[a] = un
-            sat_pos[a] = un > 1e-5
-            sat_neg[a] = un < -1e-5
+        un_l[0], un_l[1], un_l[2] = un0, un1, un2
+        sat_pos[0], sat_pos[1], sat_pos[2] = un0 > 1e-5, un1 > 1e-5, un2 > 1e-5
+        sat_neg[0], sat_neg[1], sat_neg[2] = un0 < -1e-5, un1 < -1e-5, un2 < -1e-5
         f = self.thr_mdl_fac
         if f > 0.0:
             c = 1.0 - f

@@ -94,14 +94,6 @@ class SensorModel:
         self._buf: list[list[float]] = []
         self._i = 0
 
-    def _normals(self) -> list[float]:
-        if self._i >= len(self._buf):
-            self._buf = self._rng.standard_normal((_BLOCK, 16)).tolist()
-            self._i = 0
-        z = self._buf[self._i]
-        self._i += 1
-        return z
-
     def frame(self, truth: tuple[float, ...], range_true_m: float) -> SensorFrame:
         """Sensor frame for a truth snapshot (layout ``TRUTH_LEN``) and the true range (m, inf = no hit)."""
         t, q, w, a, p, v, rng_m = self.values(truth, range_true_m)
@@ -109,23 +101,42 @@ class SensorModel:
                            acc_frd_m_s2=np.array(a), pos_ned_m=np.array(p), vel_ned_m_s=np.array(v),
                            range_m=rng_m)
 
-    def values(self, truth: tuple[float, ...], range_true_m: float) -> tuple:
+    def values(self, truth: tuple[float, ...], range_true_m: float,
+               r: tuple[float, ...] | None = None) -> tuple:
         """What :meth:`frame` reports, as plain Python floats (no arrays; the SITL's hot path):
-        ``(t_s, q_wxyz, rates_frd, acc_frd, pos_ned, vel_ned, range_m)`` with 3- / 4-tuples."""
+        ``(t_s, q_wxyz, rates_frd, acc_frd, pos_ned, vel_ned, range_m)`` with 3- / 4-tuples.
+
+        ``r``: optionally ``sitl.dynamics.rotmat_from_quat`` of the truth's quaternion, if the caller
+        has it already (its entries are the same expressions as computed here, so the same floats).
+        """
         (t, pn, pe, pd, vn, ve, vd, qw, qx, qy, qz, wx, wy, wz, sn, se, sd) = truth
         # specific force NED -> FRD: R^T sf
-        xx, yy, zz = qx * qx, qy * qy, qz * qz
-        xy, xz, yz = qx * qy, qx * qz, qy * qz
-        qwx, qwy, qwz = qw * qx, qw * qy, qw * qz
-        ax = (1.0 - 2.0 * (yy + zz)) * sn + 2.0 * (xy + qwz) * se + 2.0 * (xz - qwy) * sd
-        ay = 2.0 * (xy - qwz) * sn + (1.0 - 2.0 * (xx + zz)) * se + 2.0 * (yz + qwx) * sd
-        az = 2.0 * (xz + qwy) * sn + 2.0 * (yz - qwx) * se + (1.0 - 2.0 * (xx + yy)) * sd
+        if r is None:
+            xx, yy, zz = qx * qx, qy * qy, qz * qz
+            xy, xz, yz = qx * qy, qx * qz, qy * qz
+            qwx, qwy, qwz = qw * qx, qw * qy, qw * qz
+            ax = (1.0 - 2.0 * (yy + zz)) * sn + 2.0 * (xy + qwz) * se + 2.0 * (xz - qwy) * sd
+            ay = 2.0 * (xy - qwz) * sn + (1.0 - 2.0 * (xx + zz)) * se + 2.0 * (yz + qwx) * sd
+            az = 2.0 * (xz + qwy) * sn + 2.0 * (yz - qwx) * se + (1.0 - 2.0 * (xx + yy)) * sd
+        else:
+            r11, r12, r13, r21, r22, r23, r31, r32, r33 = r
+            ax = r11 * sn + r21 * se + r31 * sd
+            ay = r12 * sn + r22 * se + r32 * sd
+            az = r13 * sn + r23 * se + r33 * sd
         rng_m = range_true_m
         nz = self.noise
         if nz is not None:
-            z = self._normals()
+            # next row of the block of normals (drawn _BLOCK rows at a time)
+            i = self._i
+            buf = self._buf
+            if i >= len(buf):
+                buf = self._buf = self._rng.standard_normal((_BLOCK, 16)).tolist()
+                i = 0
+            z = buf[i]
+            self._i = i + 1
             # attitude: q * exp(delta / 2), delta ~ N(0, att_std^2) per body axis
-            hx, hy, hz = (0.5 * nz.att_std_rad * z[0], 0.5 * nz.att_std_rad * z[1], 0.5 * nz.att_std_rad * z[2])
+            ha = 0.5 * nz.att_std_rad  # (0.5 * std) * z, as before
+            hx, hy, hz = ha * z[0], ha * z[1], ha * z[2]
             qw, qx, qy, qz = (qw - qx * hx - qy * hy - qz * hz,
                               qx + qw * hx + qy * hz - qz * hy,
                               qy + qw * hy - qx * hz + qz * hx,

@@ -428,9 +428,11 @@ def test_replay_progress_line_on_stderr(flight, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert "replay:" in err and "%" in err and err.strip().endswith("calls)")
     from companion.recording.parallel_replay import replay_log
-    replay_log(flight, progress=True, parallel=True)     # streamed: progress through the file
+    _, rep = replay_log(flight, progress=True, parallel=True)   # streamed: progress through the file
     err = capsys.readouterr().err
-    assert "replay:" in err and err.strip().endswith(f"({flight.stat().st_size}/{flight.stat().st_size} bytes)")
+    size = flight.stat().st_size
+    # (with other threads alive, as in a full test run, it reads in this process: progress in calls)
+    assert "replay:" in err and err.strip().endswith(f"({size}/{size} bytes)" if rep.parallel_read else "calls)")
 
 
 def test_replay_is_fast(tmp_path, stub_controller):
