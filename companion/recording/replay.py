@@ -1234,6 +1234,9 @@ def main_replay(argv: list[str] | None = None) -> int:
     except CompanionError as exc:
         print(f"companion replay: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:          # Ctrl-C: nothing half-written to clean up, no traceback
+        print("companion replay: interrupted", file=sys.stderr)
+        return 130
     _print_human(rep, run)
     if args.json:
         print(json.dumps(rep.to_dict()))

@@ -343,6 +343,18 @@ except ReplayError as exc:
     assert r.stdout.startswith("ERR ") and "ended without a result" in r.stdout, r.stdout
 
 
+def test_replay_ctrl_c_is_a_one_line_exit_130(flight, monkeypatch, capsys):
+    from companion.recording import replay as rp
+
+    def interrupted(self, calls, prog=None):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(rp._Driver, "feed", interrupted)
+    assert main_replay([str(flight), "--no-progress"]) == 130
+    err = capsys.readouterr().err
+    assert err.strip() == "companion replay: interrupted"
+
+
 def test_companion_replay_cli_reads_in_a_forked_process(flight):
     """``companion replay`` (a fresh process, no other threads) forks its reader for a big log and
     reports the same figures as the in-process read-then-replay."""
