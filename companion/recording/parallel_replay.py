@@ -73,7 +73,9 @@ def replay_log(path: str | Path, config_overrides: dict[str, Any] | None = None,
     keep_topics : iterable of str
         Non-input topics the returned run keeps (:meth:`RecordedRun.messages`).
     parallel : bool, optional
-        Force (True) or forbid (False) the forked reader; default: when it can help.
+        Ask for (True) or forbid (False) the forked reader; default: for logs of at least
+        :data:`PARALLEL_MIN_BYTES`. Without ``os.fork`` or with other threads alive it reads in
+        this process anyway (``report.parallel_read`` says which).
 
     Returns
     -------
@@ -97,7 +99,10 @@ def replay_log(path: str | Path, config_overrides: dict[str, Any] | None = None,
         parallel = size >= PARALLEL_MIN_BYTES
     if parallel and (not hasattr(os, "fork") or threading.active_count() > 1):
         parallel = False
-    import companion.controller.pipeline  # noqa: F401,PLC0415 (~0.6 s of imports: not the replay's time)
+    try:
+        import companion.controller.pipeline  # noqa: F401,PLC0415 (~0.6 s of imports: not the replay's time)
+    except ImportError:
+        pass                                  # (building the core then says so, as a ReplayError)
     wall0 = time.perf_counter()
     if not parallel:
         run = read_log(p, keep_topics=tuple(dict.fromkeys(keep + REPLAY_KEEP_TOPICS)))
