@@ -28,6 +28,8 @@ from typing import Any, Callable
 
 from pymavlink.dialects.v20 import common as _common
 
+from companion.link.codec import FrameDecoder as _CodecFrameDecoder, crc_function
+
 __all__ = ["FrameEncoder", "FrameDecoder", "split_frames"]
 
 _STX_V2 = 0xFD
@@ -35,21 +37,6 @@ _IFLAG_SIGNED = 0x01
 _SIG_LEN = 13
 _HDR_V2 = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
-
-
-def _crc_fn(dialect: ModuleType) -> Callable[[Any, int], int]:
-    """``crc(data, initial)``: CRC-16/MCRF4XX (MAVLink's X.25) continuing from ``initial``."""
-    fast = getattr(dialect, "mcrf4xx", None)
-    if fast is not None:
-        return fast
-    x25 = dialect.x25crc
-
-    def slow(data, initial: int) -> int:
-        c = x25()
-        c.crc = initial
-        c.accumulate(bytes(data))
-        return c.crc
-    return slow
 
 
 def _wire_fields(cls) -> list[tuple[int, str, int]] | None:
@@ -146,7 +133,7 @@ class FrameEncoder:
         self.srcSystem = srcSystem
         self.srcComponent = srcComponent
         self._dialect = dialect
-        self._crc = _crc_fn(dialect)
+        self._crc = crc_function(dialect)
         # cls -> (args getter, unpacker.pack, msg id, CRC_EXTRA byte) or None (use msg.pack)
         self._specs: dict[type, tuple | None] = {}
         # the same for frame_args (getter of the constructor arguments) or None (build the message)
@@ -247,68 +234,21 @@ def split_frames(data) -> list[tuple[int, int]] | None:
 class FrameDecoder:
     """``decode(frame)``: what ``dialect.MAVLink(...).decode(frame)`` returns for one complete MAVLink 2
     frame of a known message (parser without a signing key), or None when pymavlink would reject
-    it or build something else (bad CRC, unknown id) -- the caller then takes pymavlink's path."""
+    it or build something else (bad CRC, unknown id) -- the caller then takes pymavlink's path.
+
+    The companion codec's decoder (:class:`companion.link.codec.FrameDecoder`) does the work; this
+    only reads the id from the frame and turns its ValueError into None.
+    """
 
     def __init__(self, dialect: ModuleType = _common) -> None:
         self._map = dialect.mavlink_map
-        self._header = dialect.MAVLink_header
-        self._crc = _crc_fn(dialect)
-        self._ignore_crc = bool(getattr(dialect, "MAVLINK_IGNORE_CRC", 0))
-        self._specs: dict[int, tuple] = {}
-
-    def _spec(self, msg_id: int) -> tuple | None:
-        cls = self._map.get(msg_id)
-        if cls is None:
-            return None
-        order_map, len_map = cls.orders, cls.lengths
-        simple = sum(len_map) == len(len_map)
-        strings = [i for i, t in enumerate(cls.fieldtypes) if t == "char"]
-        # per field in declaration order: (index of its first value in the unpacked tuple, count)
-        fields = tuple((sum(len_map[:order]), len_map[order]) for order in order_map)
-        spec = (cls, cls.unpacker, cls.unpacker.size, bytes((cls.crc_extra,)), simple,
-                tuple(order_map), fields, bool(strings))
-        self._specs[msg_id] = spec
-        return spec
+        self._dec = _CodecFrameDecoder(dialect)
 
     def decode(self, msgbuf: bytearray):
-        mlen = msgbuf[1]
-        incompat, compat, seq, src_sys, src_comp = msgbuf[2], msgbuf[3], msgbuf[4], msgbuf[5], msgbuf[6]
         msg_id = msgbuf[7] | (msgbuf[8] << 8) | (msgbuf[9] << 16)
-        spec = self._specs.get(msg_id)
-        if spec is None:
-            spec = self._spec(msg_id)
-            if spec is None:
-                return None
-        cls, unpacker, csize, extra, simple, order_map, fields, has_str = spec
-        sig = _SIG_LEN if incompat & _IFLAG_SIGNED else 0
-        end = len(msgbuf) - 2 - sig
-        if mlen != end - 10:
+        if msg_id not in self._map:
             return None
-        crc = msgbuf[end] | (msgbuf[end + 1] << 8)
-        if crc != self._crc(extra, self._crc(msgbuf[1:end], 0xFFFF)) and not self._ignore_crc:
+        try:
+            return self._dec.decode(msgbuf, msg_id)
+        except ValueError:                  # length or CRC mismatch
             return None
-        if mlen >= csize:
-            t = unpacker.unpack_from(msgbuf, 10)
-        else:
-            t = unpacker.unpack(bytes(msgbuf[10:end]) + bytes(csize - mlen))
-        if simple:
-            tlist = [t[o] for o in order_map]
-        else:
-            tlist = []
-            for tip, L in fields:
-                field = t[tip]
-                if L == 1 or isinstance(field, bytes):
-                    tlist.append(field)
-                else:
-                    tlist.append(list(t[tip:tip + L]))
-        if has_str:
-            for i, elem in enumerate(tlist):
-                if isinstance(elem, bytes):
-                    tlist[i] = elem.rstrip(b"\x00")
-        m = cls(*tlist)
-        m._signed = False
-        m._msgbuf = msgbuf
-        m._payload = msgbuf[6:end]
-        m._crc = crc
-        m._header = self._header(msg_id, incompat, compat, mlen, seq, src_sys, src_comp)
-        return m

@@ -54,7 +54,7 @@ _HDR_V2 = struct.Struct("<BBBBBBBHB")
 _CRC16 = struct.Struct("<H")
 
 
-def _crc_function(dialect: ModuleType):
+def crc_function(dialect: ModuleType):
     """``crc(data, initial)``: MAVLink's CRC-16/MCRF4XX continuing from ``initial`` (fastcrc when the
     dialect has it, else the dialect's pure-Python ``x25crc``)."""
     fast = getattr(dialect, "mcrf4xx", None)
@@ -70,7 +70,7 @@ def _crc_function(dialect: ModuleType):
     return slow
 
 
-class _FrameDecoder:
+class FrameDecoder:
     """What ``dialect.MAVLink(...).decode(frame)`` returns for one complete frame of a known message
     (our parser never holds a signing key), without its per-call overhead: same message class,
     fields, ``_header``, ``_msgbuf``, ``_payload``, ``_crc``, ``_signed``. Raises ``ValueError`` where
@@ -79,7 +79,7 @@ class _FrameDecoder:
     def __init__(self, dialect: ModuleType) -> None:
         self._map = dialect.mavlink_map
         self._header = dialect.MAVLink_header
-        self._crc = _crc_function(dialect)
+        self._crc = crc_function(dialect)
         self._ignore_crc = bool(getattr(dialect, "MAVLINK_IGNORE_CRC", 0))
         self._specs: dict[int, tuple] = {}
 
@@ -177,8 +177,8 @@ class MavlinkCodec:
         self.stats = CodecStats()
         self._map: dict[int, Any] = dialect.mavlink_map
         self._x25crc = dialect.x25crc
-        self._crc = _crc_function(dialect)
-        self._decoder = _FrameDecoder(dialect)
+        self._crc = crc_function(dialect)
+        self._decoder = FrameDecoder(dialect)
         self._buf = bytearray()
         self.signing = signing     # SigningState or None; never given to pymavlink (see signing.py)
 

@@ -16,7 +16,7 @@ import random
 import pytest
 from pymavlink.dialects.v20 import common as M
 
-from companion.link.codec import MavlinkCodec, _FrameDecoder
+from companion.link.codec import FrameDecoder as CodecFrameDecoder, MavlinkCodec
 from sitl.mavlink_endpoint import Port
 from sitl.mavwire import FrameDecoder, FrameEncoder, split_frames
 from sitl.plant import PlantConfig
@@ -102,7 +102,7 @@ def _frames(sim) -> list[bytes]:
 
 
 def test_decoders_match_pymavlink(sim):
-    sitl_dec, comp_dec = FrameDecoder(M), _FrameDecoder(M)
+    sitl_dec, comp_dec = FrameDecoder(M), CodecFrameDecoder(M)
     ref = M.MAVLink(None, srcSystem=1, srcComponent=1)
     for f in _frames(sim):
         want = ref.decode(bytearray(f))
@@ -113,7 +113,7 @@ def test_decoders_match_pymavlink(sim):
 
 
 def test_decoders_reject_bad_crc_and_length(sim):
-    sitl_dec, comp_dec = FrameDecoder(M), _FrameDecoder(M)
+    sitl_dec, comp_dec = FrameDecoder(M), CodecFrameDecoder(M)
     f = bytearray(_frames(sim)[4])
     mid = f[7] | f[8] << 8 | f[9] << 16
     bad = bytearray(f)
@@ -137,7 +137,7 @@ def test_signed_frame_decodes_like_pymavlink_without_key(sim):
     signed = st.sign_frame(raw, msg.crc_extra)
     ref = M.MAVLink(None, srcSystem=1, srcComponent=1).decode(bytearray(signed))
     _same_message(FrameDecoder(M).decode(bytearray(signed)), ref)
-    _same_message(_FrameDecoder(M).decode(bytearray(signed), 30), ref)
+    _same_message(CodecFrameDecoder(M).decode(bytearray(signed), 30), ref)
 
 
 def test_split_frames():
