@@ -41,8 +41,8 @@ from typing import Any, Iterable
 
 from companion.recording.replay import (CALL_COMMAND, CALL_SAMPLE, CALL_TICK, REPLAY_KEEP_TOPICS,
                                         RecordedRun, ReplayError, ReplayReport, _Driver, _Progress,
-                                        no_ticks_error, quiet_gc, read_log, recorded_touchdown, replay,
-                                        same_code)
+                                        before_last_tick, no_ticks_error, quiet_gc, read_log,
+                                        recorded_touchdown, replay, same_code, sample_classes)
 
 __all__ = ["replay_log", "PARALLEL_MIN_BYTES"]
 
@@ -52,11 +52,14 @@ _LEN = struct.Struct("<I")
 _F_SETPIPE_SZ = 1031           # fcntl command (Linux): a 1 MiB pipe, fewer wake-ups per frame
 
 
-def _sample_classes() -> tuple[type, ...]:
-    """The dataclasses of :mod:`companion.types` in a fixed order (the index a sample travels by)."""
-    from companion import types as t
-    return tuple(cls for name in sorted(dir(t)) for cls in (getattr(t, name),)
-                 if isinstance(cls, type) and dataclasses.is_dataclass(cls) and cls.__module__ == t.__name__)
+def _merge_setpoints(dst: dict[int, list[tuple]], items: Iterable[tuple[int, list[tuple]]]) -> None:
+    """Add ``(t_ns, [setpoint, ...])`` items to ``dst`` (a deadline seen again extends its list)."""
+    for t, lst in items:
+        have = dst.get(t)
+        if have is None:
+            dst[t] = lst
+        else:
+            have.extend(lst)
 
 
 def replay_log(path: str | Path, config_overrides: dict[str, Any] | None = None, *,
@@ -104,12 +107,19 @@ def replay_log(path: str | Path, config_overrides: dict[str, Any] | None = None,
     except ImportError:
         pass                                  # (building the core then says so, as a ReplayError)
     wall0 = time.perf_counter()
-    if not parallel:
+    if parallel:
+        run, rep = _forked(p, size, keep, config_overrides, config_file, progress)
+    else:
         run = read_log(p, keep_topics=tuple(dict.fromkeys(keep + REPLAY_KEEP_TOPICS)))
         rep = replay(run, config_overrides, config_file=config_file, progress=progress)
-        rep.wall_s = time.perf_counter() - wall0
-        rep.rtf = rep.flight_s / rep.wall_s if rep.wall_s > 0 else math.inf
-        return run, rep
+    rep.wall_s = time.perf_counter() - wall0
+    rep.rtf = rep.flight_s / rep.wall_s if rep.wall_s > 0 else math.inf
+    return run, rep
+
+
+def _forked(p: Path, size: int, keep: tuple[str, ...], config_overrides: dict[str, Any] | None,
+            config_file: str | Path | None, progress: bool) -> tuple[RecordedRun, ReplayReport]:
+    """The reader forked, the replay here (see the module docstring)."""
     rfd, wfd = os.pipe()
     try:
         import fcntl
@@ -137,8 +147,6 @@ def replay_log(path: str | Path, config_overrides: dict[str, Any] | None = None,
         except ProcessLookupError:
             pass
         os.waitpid(pid, 0)
-    rep.wall_s = time.perf_counter() - wall0
-    rep.rtf = rep.flight_s / rep.wall_s if rep.wall_s > 0 else math.inf
     rep.parallel_read = True
     return run, rep
 
@@ -148,7 +156,7 @@ class _Sender:
     def __init__(self, fd: int, keep: tuple[str, ...]) -> None:
         self.fd = fd
         self.keep = keep
-        self.index = {cls: i for i, cls in enumerate(_sample_classes())}
+        self.index = {cls: i for i, cls in enumerate(sample_classes())}
         self.getters: dict[type, Any] = {}
         self.all_sp: dict[int, list[tuple]] = {}
         self.land: list[tuple[int, int, Any]] = []     # the first "land" command (recorded touchdown)
@@ -163,13 +171,7 @@ class _Sender:
     def chunk(self, run: RecordedRun, offset: int) -> None:
         calls, run.calls = run.calls, []
         sps, run.setpoints = run.setpoints, {}
-        all_sp = self.all_sp
-        for t, lst in sps.items():
-            have = all_sp.get(t)
-            if have is None:
-                all_sp[t] = lst
-            else:
-                have.extend(lst)
+        _merge_setpoints(self.all_sp, sps.items())
         out: list[Any] = []
         add = out.append
         index, getters = self.index, self.getters
@@ -234,7 +236,7 @@ def _frames(f: Any, path: Path) -> Any:
 
 def _drive(path: Path, size: int, f: Any, overrides: dict[str, Any] | None, config_file: str | Path | None,
            progress: bool) -> tuple[RecordedRun, ReplayReport]:
-    classes = _sample_classes()
+    classes = sample_classes()
     run = RecordedRun(path=path)
     calls = run.calls
     setpoints = run.setpoints
@@ -264,12 +266,7 @@ def _drive(path: Path, size: int, f: Any, overrides: dict[str, Any] | None, conf
                     t, k, v = c
                     add((CALL_SAMPLE, t, classes[k](*v)) if k >= 0 else (CALL_COMMAND, t, v))
             calls.extend(new)
-            for t, lst in sps:
-                have = setpoints.get(t)
-                if have is None:
-                    setpoints[t] = lst
-                else:
-                    have.extend(lst)
+            _merge_setpoints(setpoints, sps)
             if last >= 0:
                 seen_tick = True
                 if drv is None and "config_json" in run.metadata:    # (else: build it at the end)
@@ -291,11 +288,7 @@ def _drive(path: Path, size: int, f: Any, overrides: dict[str, Any] | None, conf
         raise no_ticks_error(run)
     if drv is None:
         drv = _Driver(run, overrides, config_file)
-    if run.truncated:
-        # the last tick's outputs may be cut off mid-way: replay up to the tick before it
-        last = max(i for i, c in enumerate(held) if c[0] == CALL_TICK)
-        held = held[:last]
-    drv.feed(held)
+    drv.feed(before_last_tick(held) if run.truncated else held)
     rep = drv.rep
     rep.truncated, rep.notice, rep.bad_samples = run.truncated, run.notice, run.bad_samples
     rep.recorder_dropped, rep.same_code = info["recorder_dropped"], same_code(run)

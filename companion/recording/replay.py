@@ -238,19 +238,23 @@ def _restore_nonfinite(d: dict[str, Any]) -> dict[str, Any]:
     return d
 
 
+def sample_classes() -> tuple[type, ...]:
+    """The dataclasses of :mod:`companion.types` (what ``/core/sample`` carries), in name order."""
+    from companion import types as t
+    return tuple(cls for name in sorted(dir(t)) for cls in (getattr(t, name),)
+                 if isinstance(cls, type) and dataclasses.is_dataclass(cls) and cls.__module__ == t.__name__)
+
+
 def _sample_builders() -> dict[str, Any]:
     """kind name -> function(fields dict) -> dataclass instance, for every dataclass in companion.types.
 
     Values keep the type they were logged with (an int stays an int), so the rebuilt samples are
     the ones the core saw; ``null`` becomes NaN and lists become tuples.
     """
-    from companion import types as t
     out: dict[str, Any] = {}
     nan = math.nan
-    for name in dir(t):
-        cls = getattr(t, name)
-        if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)) or cls.__module__ != t.__name__:
-            continue
+    for cls in sample_classes():
+        name = cls.__name__
         names = tuple(f.name for f in dataclasses.fields(cls) if f.init)
         # fields declared as tuples (logged as JSON arrays): converted without a per-value test
         seq = tuple(i for i, f in enumerate(dataclasses.fields(cls))
@@ -1070,6 +1074,13 @@ class _Driver:
         return rep
 
 
+def before_last_tick(calls: list[tuple[int, int, Any]]) -> list[tuple[int, int, Any]]:
+    """The calls before the last tick (a truncated log: that tick's outputs may be cut off mid-way,
+    so it is not replayed)."""
+    last = max(i for i, c in enumerate(calls) if c[0] == CALL_TICK)
+    return calls[:last]
+
+
 def no_ticks_error(run: RecordedRun) -> ReplayError:
     present = ", ".join(run.topics[:8]) or "none"
     return ReplayError(f"{run.path}: no /core/tick messages to replay (topics: {present})")
@@ -1101,11 +1112,7 @@ def replay(run: RecordedRun, config_overrides: dict[str, Any] | None = None, *,
     if not any(c[0] == CALL_TICK for c in run.calls):
         raise no_ticks_error(run)
     drv = _Driver(run, config_overrides, config_file)
-    calls = run.calls
-    if run.truncated:
-        # the last tick's outputs may be cut off mid-way: replay up to the tick before it
-        last = max(i for i, c in enumerate(calls) if c[0] == CALL_TICK)
-        calls = calls[:last]
+    calls = before_last_tick(run.calls) if run.truncated else run.calls
     rep = drv.rep
     rep.truncated, rep.notice, rep.bad_samples = run.truncated, run.notice, run.bad_samples
     rep.recorder_dropped, rep.same_code = run.recorder_dropped, same_code(run)
