@@ -27,6 +27,8 @@ import time
 
 import numpy as np
 
+import firmware_params
+
 GROUP = "companion"
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
@@ -91,7 +93,7 @@ def _with_sitl(backend: str, instance: int, hover_s: float, prio: int = 0) -> di
     sitl = subprocess.Popen(
         [sys.executable, "-m", "sitl", "--start", "hover", "--height", "1", "--slope-roll-deg", "10",
          "--instance", str(instance), "--no-gcs", "--duration", str(hover_s + 40),
-         "--params", str(ROOT / "firmware_params" / "slope_lander_all.params")],
+         "--params", str(firmware_params.path(firmware_params.ALL_PARAMS))],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     # the stall probe runs beside the loop: a missed tick within 5 ms after a probe gap longer than
     # one period is the machine's (neither process ran), not the loop's

@@ -63,8 +63,8 @@ def free_port() -> int:
 
 def flood(port: int, rate_hz: float, stop: threading.Event, key_bytes: bytes | None, counter: list) -> None:
     """Forged telemetry at ``rate_hz`` to the companion's port, from another socket (the attacker)."""
-    from companion.link.codec import MavlinkCodec
-    from companion.link.signing import SigningKey, SigningState
+    from mavcommon.codec import MavlinkCodec
+    from mavcommon.signing import SigningKey, SigningState
     sg = SigningState(SigningKey(key_bytes)) if key_bytes else None   # a *wrong* key
     c = MavlinkCodec(1, 1, signing=sg)
     frames = [c.encode(c.mav.attitude_encode(i, 0.5, 0.3, 0.0, 0.0, 0.0, 0.0)) for i in range(256)]
@@ -91,15 +91,16 @@ async def main_async(args) -> dict:
     from companion.clock import MonotonicClock
     from companion.config import load_config
     from companion.link.pymavlink_link import PymavlinkLink
-    from companion.link.signing import SigningKey, SigningState
     from companion.mission import Mission
     from companion.recording.mcap_recorder import McapRecorder
+    import firmware_params
+    from mavcommon.signing import SigningKey, SigningState
 
     L, P = free_port(), free_port()
     tmp = Path(tempfile.mkdtemp(prefix="bench_link_"))
     key = SigningKey(os.urandom(32)) if args.sign else None
     sitl_cmd = [sys.executable, "-m", "sitl", "--no-gcs", "--params",
-                str(ROOT / "firmware_params" / "slope_lander_all.params"),
+                str(firmware_params.path(firmware_params.ALL_PARAMS)),
                 "--offboard-local-port", str(L), "--offboard-port", str(P),
                 "--duration", str(args.minutes * 60 + 120), "--log-level", "WARNING"]
     if key is not None:

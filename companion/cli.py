@@ -145,7 +145,7 @@ async def _fly(args: argparse.Namespace) -> int:
     clock = MonotonicClock()
     signing_kw: dict[str, Any] = {}
     if args.signing_key:
-        from companion.link.signing import signing_from_file
+        from mavcommon.signing import signing_from_file
         signing_kw["signing"] = signing_from_file(args.signing_key, require=cfg.link.require_signing,
                                                   backend=cfg.link.backend)
         if cfg.link.backend == "pymavlink":
@@ -328,7 +328,7 @@ def _demo_variants(args: argparse.Namespace, cfg, variants, live: Any) -> int:
         try:
             if args.signing_key:
                 from companion.demo import LockstepRun
-                from companion.link.signing import apply_lockstep_signing, load_key_file
+                from mavcommon.signing import apply_lockstep_signing, load_key_file
                 lockstep = LockstepRun(run_cfg, opts, rec)
                 apply_lockstep_signing(lockstep, load_key_file(args.signing_key),
                                        require=run_cfg.link.require_signing)

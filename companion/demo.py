@@ -13,12 +13,12 @@ import asyncio
 import dataclasses
 import math
 import time
-from pathlib import Path
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
 
+import firmware_params
 from companion.clock import ManualClock, settle
 from companion.config import AppConfig
 from companion.core import Phase, TickResult
@@ -62,8 +62,8 @@ def stream_rates(cfg: AppConfig) -> dict[int, float]:
             132: cfg.link.distance_hz, 245: 5.0}
 
 
-#: The parameter file the demo's SITL loads, as a user would load it into PX4 (the repository's).
-DEFAULT_PARAMS_FILE = Path(__file__).resolve().parent.parent / "firmware_params" / "slope_lander_all.params"
+#: The parameter file the demo's SITL loads, as a user would load it into PX4 (the shipped one).
+DEFAULT_PARAMS_FILE = firmware_params.path(firmware_params.ALL_PARAMS)
 
 
 def build_sim(opts: DemoOptions, param_overrides: dict[str, float] | None = None):

@@ -1,14 +1,15 @@
-"""Exception tree of the companion. Only ``companion.cli.main`` turns these into exit codes."""
+"""Exception tree of the companion. Only ``companion.cli.main`` turns these into exit codes.
+
+The root and :class:`ConfigError` live in :mod:`mavcommon.errors` because the shared signing-key and
+``.params`` file code raises them too.
+"""
 
 from __future__ import annotations
 
+from mavcommon.errors import CompanionError, ConfigError
 
-class CompanionError(Exception):
-    """Base of every error the companion raises on purpose."""
-
-
-class ConfigError(CompanionError, ValueError):
-    """A configuration value is missing, of the wrong type or out of range. The message names the key."""
+__all__ = ["CompanionError", "ConfigError", "DimensionError", "LinkError", "LinkTimeout",
+           "CommandRejected", "FailsafeError"]
 
 
 class DimensionError(CompanionError, ValueError):

@@ -280,7 +280,7 @@ class UdpFaultProxy:
         return self._loop.time() - self._t0
 
     async def start(self) -> None:
-        from companion.link.codec import MavlinkCodec
+        from mavcommon.codec import MavlinkCodec
 
         self._hb_codec = MavlinkCodec(255, 190)   # reads headers only; signatures are not checked here
         loop = asyncio.get_running_loop()

@@ -23,12 +23,13 @@ from companion.clock import Clock
 from companion.config import AppConfig, to_dict
 from companion.core import FlightCore, Phase, TickResult
 from companion.errors import CommandRejected, FailsafeError, LinkError, LinkTimeout
-from companion.link.base import (PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_MAIN_AUTO,
-                                 PX4_MAIN_OFFBOARD, AutopilotLink)
+from companion.link.base import AutopilotLink
 from companion.loop import LoopStats, prepare_runtime, run_fixed_rate
 from companion.planning import PlanWorker, PlanWorkerError
 from companion.recording.base import NullRecorder, Recorder
 from companion.types import VehicleStatus
+from mavcommon.px4 import (MAV_LANDED_STATE_IN_AIR, MAV_LANDED_STATE_ON_GROUND, PX4_AUTO_LAND, PX4_AUTO_LOITER,
+                           PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD)
 
 log = logging.getLogger(__name__)
 
@@ -50,9 +51,6 @@ async def _in_thread(fn: Any) -> Any:
         return await asyncio.to_thread(fn)
     finally:
         sys.setswitchinterval(old)
-
-MAV_LANDED_STATE_ON_GROUND = 1
-MAV_LANDED_STATE_IN_AIR = 2
 
 
 async def param_preflight(mission: "Mission") -> None:

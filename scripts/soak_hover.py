@@ -51,6 +51,8 @@ if str(ROOT) not in sys.path:
 
 import psutil  # noqa: E402
 
+import firmware_params  # noqa: E402
+
 MB = 1024 * 1024
 
 
@@ -99,7 +101,7 @@ async def soak(args: argparse.Namespace) -> dict[str, Any]:
         from companion.demo import stream_rates
         kw["stream_rates"] = stream_rates(cfg)
     if args.signing_key:
-        from companion.link.signing import signing_from_file
+        from mavcommon.signing import signing_from_file
         kw["signing"] = signing_from_file(args.signing_key, backend=args.backend)
     rec = None
     if args.log:
@@ -236,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_sitl:
         cmd = [sys.executable, "-m", "sitl", "--start", "hover", "--height", "1", "--slope-roll-deg", "10",
                "--instance", str(args.instance), "--no-gcs", "--duration", str(args.hover_s + 120),
-               "--params", str(ROOT / "firmware_params" / "slope_lander_all.params")]
+               "--params", str(firmware_params.path(firmware_params.ALL_PARAMS))]
         if args.signing_key:
             cmd += ["--signing-key", args.signing_key]
         for kv in args.sitl_param:

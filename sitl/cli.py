@@ -115,7 +115,7 @@ def _make_sim(args):
     overrides = dict(_parse_param(p) for p in args.param)
     key = None
     if args.signing_key:
-        from companion.link.signing import load_key_file
+        from mavcommon.signing import load_key_file
         key = load_key_file(args.signing_key)   # SigningKeyError (a ValueError) names the fix
     elif args.allow_unsigned:
         raise ValueError("--allow-unsigned needs --signing-key")

@@ -43,6 +43,12 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from mavcommon.px4 import ATTITUDE_IGNORE as _ATTITUDE_IGNORE
+from mavcommon.px4 import BODY_PITCH_RATE_IGNORE as _BODY_PITCH_RATE_IGNORE
+from mavcommon.px4 import BODY_ROLL_RATE_IGNORE as _BODY_ROLL_RATE_IGNORE
+from mavcommon.px4 import BODY_YAW_RATE_IGNORE as _BODY_YAW_RATE_IGNORE
+from mavcommon.px4 import THROTTLE_IGNORE as _THROTTLE_IGNORE
+from mavcommon.px4 import THRUST_BODY_SET as _THRUST_BODY_SET
 from sitl.flight_control import (GRAVITY, AttitudeControl, PositionControl, q_from_euler,
                                  q_normalize, q_to_euler)
 
@@ -54,14 +60,6 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 _NAN = math.nan
-
-# ATTITUDE_TARGET_TYPEMASK bits
-_BODY_ROLL_RATE_IGNORE = 1
-_BODY_PITCH_RATE_IGNORE = 2
-_BODY_YAW_RATE_IGNORE = 4
-_THRUST_BODY_SET = 32
-_THROTTLE_IGNORE = 64
-_ATTITUDE_IGNORE = 128
 
 FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 that forces
 _HOVER_Z_ACC_DOWN = 100.0  # m/s^2: PX4 "high downwards acceleration so that there is no thrust"

@@ -62,6 +62,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from mavcommon.signing import EPOCH_US  # SYSTEM_TIME = this + sim time
 from sitl.commander import FORCE_MAGIC, MavResult
 from sitl.flight_control import q_conj, q_mul
 from sitl.mavwire import FrameDecoder, FrameEncoder, split_frames
@@ -78,7 +79,6 @@ ORIGIN_LAT_DEG = 47.397742
 ORIGIN_LON_DEG = 8.545594
 ORIGIN_ALT_M = 488.0  # m AMSL of local down = 0
 EARTH_RADIUS_M = 6371000.0
-EPOCH_US = 1_767_225_600_000_000  # 2026-01-01T00:00:00Z: SYSTEM_TIME = this + sim time
 MAX_STREAM_RATE_HZ = 1000.0
 _MAG_NED_GAUSS = (0.21, 0.0, 0.43)
 _PARAMS_PER_STEP = 8  # PARAM_VALUEs sent per physics step while answering PARAM_REQUEST_LIST
@@ -472,7 +472,7 @@ class MavlinkEndpoint:
         ``key`` is a :class:`companion.link.signing.SigningKey`; ``now_ticks`` gives the signing
         timestamp (default: the wall clock).
         """
-        from companion.link.signing import PX4_UNSIGNED_ALLOWED, SigningState  # only signing needs it
+        from mavcommon.signing import PX4_UNSIGNED_ALLOWED, SigningState  # only signing needs it
 
         self._signing = (key, bool(require), now_ticks, SigningState, PX4_UNSIGNED_ALLOWED)
         for p in self.ports.values():

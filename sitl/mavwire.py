@@ -28,7 +28,7 @@ from typing import Any, Callable
 
 from pymavlink.dialects.v20 import common as _common
 
-from companion.link.codec import FrameDecoder as _CodecFrameDecoder, crc_function
+from mavcommon.codec import FrameDecoder as _CodecFrameDecoder, crc_function
 
 __all__ = ["FrameEncoder", "FrameDecoder", "split_frames"]
 
@@ -236,7 +236,7 @@ class FrameDecoder:
     frame of a known message (parser without a signing key), or None when pymavlink would reject
     it or build something else (bad CRC, unknown id) -- the caller then takes pymavlink's path.
 
-    The companion codec's decoder (:class:`companion.link.codec.FrameDecoder`) does the work; this
+    The shared codec's decoder (:class:`mavcommon.codec.FrameDecoder`) does the work; this
     only reads the id from the frame and turns its ValueError into None.
     """
 

@@ -27,6 +27,8 @@ import struct
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
+from mavcommon.params_file import parse_params_file
+
 __all__ = [
     "INT32", "REAL32", "ParamDef", "PARAM_DEFS", "ParamStore", "ParamError", "UnknownParamError",
     "wire_encode", "wire_decode",
@@ -427,7 +429,5 @@ class ParamStore:
         return applied, skipped
 
     def load_file(self, path: str | os.PathLike[str]) -> tuple[int, list[str]]:
-        """Load a QGC/PX4 ``.params`` text file (parsed by ``companion.px4params``)."""
-        from companion.px4params import parse_params_file  # only file loading needs the companion
-
+        """Load a QGC/PX4 ``.params`` text file (parsed by :mod:`mavcommon.params_file`)."""
         return self.load_entries(parse_params_file(path))

@@ -50,7 +50,7 @@ class SimConfig:
     """Everything a :class:`Simulation` needs.
 
     ``param_overrides`` (name -> value) are applied after ``params_file``. ``signing_key`` (a
-    :class:`companion.link.signing.SigningKey`) switches MAVLink 2 signing on for every port:
+    :class:`mavcommon.signing.SigningKey`) switches MAVLink 2 signing on for every port:
     ``signing_require`` drops unsigned / wrongly signed / replayed input (PX4 ``MAV_SIGN_CFG`` 2),
     ``signing_clock`` is ``"sim"`` (timestamps from simulated time: deterministic, for lockstep)
     or ``"wall"`` (real time, for the UDP server).
@@ -152,13 +152,12 @@ class Simulation:
         """MAVLink 2 signing on every port (see :meth:`MavlinkEndpoint.enable_signing`).
 
         ``clock="sim"``: signing timestamps = SYSTEM_TIME's epoch + simulated time (deterministic;
-        the lockstep companion must use the same, see ``companion.link.signing.apply_lockstep_signing``);
+        the lockstep companion must use the same, see ``mavcommon.signing.apply_lockstep_signing``);
         ``"wall"``: the wall clock (real-time UDP runs).
         """
-        from companion.link.signing import unix_ns_to_ticks
+        from mavcommon.signing import EPOCH_US, unix_ns_to_ticks
 
         if clock == "sim":
-            from sitl.mavlink_endpoint import EPOCH_US
             base = unix_ns_to_ticks(EPOCH_US * 1000)
             now_ticks = lambda: base + self.t_us // 10  # noqa: E731
         elif clock == "wall":

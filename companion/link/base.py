@@ -12,6 +12,8 @@ from typing import Any, Callable, Protocol
 
 from companion.types import (AttitudeSample, DistanceSample, ImuSample, LocalPositionSample,
                              RateThrustSetpoint, VehicleStatus)
+from mavcommon.px4 import (PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_AUTO_TAKEOFF,  # noqa: F401 - re-exported
+                           PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_MAIN_POSCTL)
 
 Sample = AttitudeSample | ImuSample | LocalPositionSample | DistanceSample | VehicleStatus
 
@@ -19,14 +21,6 @@ Sample = AttitudeSample | ImuSample | LocalPositionSample | DistanceSample | Veh
 #: ``raw_bytes`` may be empty for the MAVSDK backend (it does not expose frames).
 MessageListener = Callable[[str, str, dict[str, Any], bytes, int], None]
 SampleListener = Callable[[Sample, int], None]
-
-# PX4 main modes / AUTO sub modes (px4_custom_mode.h)
-PX4_MAIN_POSCTL = 3
-PX4_MAIN_AUTO = 4
-PX4_MAIN_OFFBOARD = 6
-PX4_AUTO_TAKEOFF = 2
-PX4_AUTO_LOITER = 3
-PX4_AUTO_LAND = 6
 
 
 class AutopilotLink(Protocol):

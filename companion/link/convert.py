@@ -11,6 +11,7 @@ import math
 from typing import Any
 
 from companion.types import AttitudeSample, DistanceSample, ImuSample, LocalPositionSample
+from mavcommon.px4 import px4_custom_mode  # noqa: F401 - part of this module's interface
 
 MAV_SENSOR_ROTATION_PITCH_270 = 25   # DISTANCE_SENSOR orientation "facing down"
 MAV_AUTOPILOT_INVALID = 8
@@ -63,8 +64,3 @@ def distance_from(m: Any) -> DistanceSample | None:
     lo, hi, cur = m.min_distance / 100.0, m.max_distance / 100.0, m.current_distance / 100.0
     dist = cur if lo <= cur <= hi else math.nan
     return DistanceSample(m.time_boot_ms / 1e3, dist, lo, hi)
-
-
-def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
-    """HEARTBEAT.custom_mode of a PX4 (main, sub) mode: main << 16 | sub << 24."""
-    return ((main_mode & 0xFF) << 16) | ((sub_mode & 0xFF) << 24)

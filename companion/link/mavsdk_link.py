@@ -48,12 +48,12 @@ from typing import Any, Callable, Mapping
 from companion.clock import Clock, MonotonicClock
 from companion.errors import CommandRejected, LinkError, LinkTimeout
 from companion.link import convert
-from companion.link.base import (PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_AUTO_TAKEOFF, PX4_MAIN_AUTO,
-                                 PX4_MAIN_OFFBOARD, MessageListener, Sample, SampleListener)
+from companion.link.base import MessageListener, Sample, SampleListener
 from companion.link.pymavlink_link import DEFAULT_STREAM_RATES, command_name, result_name
 from companion.link.transport import parse_url
 from companion.types import (AttitudeSample, DistanceSample, ImuSample, LocalPositionSample,
                              RateThrustSetpoint, VehicleStatus)
+from mavcommon.px4 import PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_AUTO_TAKEOFF, PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD
 
 log = logging.getLogger(__name__)
 

@@ -26,12 +26,13 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion.clock import Clock, MonotonicClock
 from companion.errors import CommandRejected, LinkError, LinkTimeout
 from companion.link import convert
-from companion.link.base import (PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_AUTO_TAKEOFF, PX4_MAIN_AUTO,
-                                 PX4_MAIN_OFFBOARD, MessageListener, Sample, SampleListener)
-from companion.link.codec import (MavlinkCodec, encode_param_set, param_bytes_to_value,
-                                  param_id_str, param_value_raw, param_value_to_bytes)
+from companion.link.base import MessageListener, Sample, SampleListener
 from companion.link.transport import Transport, UdpTransport, make_transport
 from companion.types import RateThrustSetpoint, VehicleStatus
+from mavcommon.codec import (MavlinkCodec, encode_param_set, param_bytes_to_value, param_id_str,
+                             param_value_raw, param_value_to_bytes)
+from mavcommon.px4 import (ATTITUDE_IGNORE, PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_AUTO_TAKEOFF, PX4_MAIN_AUTO,
+                           PX4_MAIN_OFFBOARD)
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +43,6 @@ MAV_STATE_ACTIVE = 4
 MAV_RESULT_ACCEPTED = 0
 MAV_RESULT_IN_PROGRESS = 5
 ARM_FORCE_MAGIC = 21196
-ATTITUDE_IGNORE = 128
 
 #: Streams requested by ``start()`` when ``stream_rates`` is not given: msg id -> Hz (0 = off).
 #: ATTITUDE_QUATERNION is switched off because it would duplicate every AttitudeSample.

@@ -23,7 +23,7 @@ from typing import Any, AsyncIterator
 
 
 from companion.clock import ManualClock, settle
-from companion.link.codec import (MavlinkCodec, param_bytes_to_value, param_id_str, param_value_raw,
+from mavcommon.codec import (MavlinkCodec, param_bytes_to_value, param_id_str, param_value_raw,
                                   param_value_to_bytes)
 from companion.link.transport import MemoryTransport
 

@@ -1,4 +1,4 @@
-"""companion.link.codec: round trips, exact byte-wise params, and a parser that never raises."""
+"""mavcommon.codec: round trips, exact byte-wise params, and a parser that never raises."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as M
 
-from companion.link.codec import (MavlinkCodec, encode_param_set, frame_msg_id, param_bytes_to_value,
+from mavcommon.codec import (MavlinkCodec, encode_param_set, frame_msg_id, param_bytes_to_value,
                                   param_id_str, param_value_raw, param_value_to_bytes, raw_payload)
 
 f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)

@@ -4,15 +4,15 @@ as a user runs it (both link backends); the SITL's ground truth comes from `sitl
 from __future__ import annotations
 
 import json
-import pathlib
 import subprocess
 import sys
 import time
 
 import pytest
 
-ROOT = pathlib.Path(__file__).resolve().parents[2]
-PARAMS = ROOT / "firmware_params" / "slope_lander_all.params"
+import firmware_params
+
+PARAMS = firmware_params.path(firmware_params.ALL_PARAMS)
 
 
 @pytest.mark.realtime

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from companion.clock import ManualClock, MonotonicClock
 from companion.errors import CommandRejected, LinkError, LinkTimeout
 from companion.link import convert
-from companion.link.codec import MavlinkCodec
+from mavcommon.codec import MavlinkCodec
 from companion.link.factory import open_link
 from companion.link.pymavlink_link import DEFAULT_STREAM_RATES, PymavlinkLink
 from companion.link.transport import MemoryTransport

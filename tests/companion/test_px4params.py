@@ -13,12 +13,12 @@ from __future__ import annotations
 import asyncio
 import math
 import struct
-from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+import firmware_params
 from companion.errors import ConfigError, LinkError, LinkTimeout
 from companion.params_tool import (PX4_DEFAULT_RATE_GAINS, RATE_GAIN_NAMES, SAFETY_REQUIREMENTS,
                                    ParamDiff, apply_params, check_params, expected_for_preflight,
@@ -29,7 +29,7 @@ from companion.px4params import (MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, PA
                                  format_params, load_params_files, parse_params_file,
                                  parse_params_text)
 
-FIRMWARE = Path(__file__).resolve().parents[2] / "firmware_params"
+FIRMWARE = firmware_params.directory()
 COMPONENT_FILES = ("companion_link.params", "offboard_failsafe.params", "rangefinder_height.params",
                    "land_detector.params", "rate_gains_paper_quad.params")
 ALL_FILE = "slope_lander_all.params"
@@ -332,7 +332,7 @@ def test_encode_accepts_integral_float_for_int32_and_decode_rejects_64_bit():
 
 
 def _shipped():
-    return sorted(FIRMWARE.glob("*.params"))
+    return firmware_params.params_files()
 
 
 def test_shipped_param_files_exist():

@@ -60,7 +60,7 @@ def run_lockstep_one(name: str, sc: dict, seed: int) -> dict:
     from companion.config import load_config
     from companion.demo import DemoOptions, LockstepRun
     from companion.faultproxy import FaultSpec, LockstepFaults
-    from companion.link.signing import apply_lockstep_signing
+    from mavcommon.signing import apply_lockstep_signing
     from sec_util import FAILSAFE_PARAMS, KEY, PhaseTrigger, finish, stall_companion
 
     rng = np.random.default_rng(10_000 + seed)

@@ -18,8 +18,8 @@ from functools import lru_cache
 
 from pymavlink.dialects.v20 import common as M
 
-from companion.link.codec import MavlinkCodec
-from companion.link.signing import SigningKey, SigningState
+from mavcommon.codec import MavlinkCodec
+from mavcommon.signing import SigningKey, SigningState
 
 FUZZ_KEY = SigningKey(bytes(range(100, 132)))
 MAX_PENDING = 280 + 13           # a codec keeps at most one partial (signed) frame

@@ -20,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
+import firmware_params
 from companion.faultproxy import FaultSpec, UdpFaultProxy
 from sec_util import classify
 
-ROOT = Path(__file__).resolve().parents[2]
-PARAMS = ROOT / "firmware_params" / "slope_lander_all.params"
+PARAMS = firmware_params.path(firmware_params.ALL_PARAMS)
 BIN = Path(sys.executable).parent
 
 

@@ -8,8 +8,8 @@ import struct
 
 from pymavlink.dialects.v20 import common as M
 
-from companion.link.codec import MavlinkCodec
-from companion.link.signing import SigningKey, SigningState, unix_ns_to_ticks
+from mavcommon.codec import MavlinkCodec
+from mavcommon.signing import EPOCH_US, SigningKey, SigningState, unix_ns_to_ticks
 
 KEY_HEX = "4f1d2c3b4a59687766554433221100ffeeddccbbaa99887766554433221100aa"
 KEY = SigningKey.from_hex(KEY_HEX)
@@ -64,7 +64,6 @@ def run_lockstep(run, timeout_s: float = 120.0):
 
 
 def sim_ticks(t_s: float) -> int:
-    from sitl.mavlink_endpoint import EPOCH_US
     return unix_ns_to_ticks(EPOCH_US * 1000) + int(t_s * 100_000)
 
 

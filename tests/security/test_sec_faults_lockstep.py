@@ -17,7 +17,7 @@ import pytest
 from companion.config import load_config
 from companion.demo import DemoOptions, LockstepRun
 from companion.faultproxy import FaultInjector, FaultSpec, LockstepFaults
-from companion.link.signing import apply_lockstep_signing
+from mavcommon.signing import apply_lockstep_signing
 from sec_util import FAILSAFE_PARAMS, KEY, PhaseTrigger, finish, run_lockstep, stall_companion
 
 SAFE = {"landed", "landing", "holding", "ground-armed"}

@@ -92,7 +92,7 @@ def test_mcap_reader_raises_only_replay_error(sample_log, data):
 def test_codec_unknown_id_garbage_header_cannot_swallow_a_real_frame():
     """Found by hypothesis (tests/companion/test_codec.py): a v1 header of an unknown message id
     whose length ended exactly at the datagram end hid the real frame behind it."""
-    from companion.link.codec import MavlinkCodec
+    from mavcommon.codec import MavlinkCodec
     tx, rx = MavlinkCodec(1, 191), MavlinkCodec(1, 1)
     frame = tx.encode(tx.mav.heartbeat_encode(18, 8, 0, 0, 4))
     assert len(rx.decode(b"\xfe\x15\x00\x00\x00X\x00\x00" + frame, end_of_packet=True)) == 1

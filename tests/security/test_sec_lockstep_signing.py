@@ -18,8 +18,8 @@ from pymavlink.dialects.v20 import common as M
 
 from companion.config import load_config
 from companion.demo import DemoOptions, LockstepRun
-from companion.link.codec import MavlinkCodec
-from companion.link.signing import SigningState, apply_lockstep_signing
+from mavcommon.codec import MavlinkCodec
+from mavcommon.signing import SigningState, apply_lockstep_signing
 from sec_util import (KEY, KEY_HEX, OTHER_KEY, codec, disarm_force, finish, resign_with_timestamp,
                       run_lockstep, set_attitude_target, set_mode, sim_ticks, write_key)
 

@@ -12,9 +12,9 @@ import pytest
 
 from companion.clock import MonotonicClock
 from companion.errors import LinkTimeout
-from companion.link.codec import MavlinkCodec
+from mavcommon.codec import MavlinkCodec
 from companion.link.pymavlink_link import PymavlinkLink
-from companion.link.signing import SigningState
+from mavcommon.signing import SigningState
 from companion.link.transport import MemoryTransport
 from rt_harness import run_realtime
 from sec_util import KEY, write_key

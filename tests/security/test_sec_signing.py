@@ -1,4 +1,4 @@
-"""MAVLink 2 signing (companion.link.signing): interoperability with pymavlink's signer, tamper /
+"""MAVLink 2 signing (mavcommon.signing): interoperability with pymavlink's signer, tamper /
 replay / stream rules as the C library applies them, and key-file handling."""
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as M
 
-from companion.link.codec import MavlinkCodec
-from companion.link.signing import (MAX_STREAMS, NEW_STREAM_WINDOW_TICKS, SigningKey, SigningKeyError,
+from mavcommon.codec import MavlinkCodec
+from mavcommon.signing import (MAX_STREAMS, NEW_STREAM_WINDOW_TICKS, SigningKey, SigningKeyError,
                                     SigningState, Verdict, load_key_file, unix_ns_to_ticks)
 from sec_util import KEY, KEY_HEX, OTHER_KEY, codec, write_key
 

@@ -12,10 +12,10 @@ import time
 import pytest
 
 from companion.link.pymavlink_link import PymavlinkLink
-from companion.link.signing import SigningState, wall_clock_ticks
+from mavcommon.signing import SigningState, wall_clock_ticks
 from companion.errors import LinkError
 from companion.link.transport import UdpTransport, make_transport
-from companion.link.codec import MavlinkCodec
+from mavcommon.codec import MavlinkCodec
 from companion.types import AttitudeSample
 from sec_util import KEY, OTHER_KEY, codec
 

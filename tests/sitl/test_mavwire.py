@@ -1,7 +1,7 @@
 """The fast MAVLink paths are byte- and object-identical to pymavlink's.
 
 * ``sitl.mavwire.FrameEncoder.frame`` == ``msg.pack(mav)`` for every message the SITL sends;
-* ``sitl.mavwire.FrameDecoder`` and ``companion.link.codec``'s decoder build the same objects as
+* ``sitl.mavwire.FrameDecoder`` and ``mavcommon.codec``'s decoder build the same objects as
   ``MAVLink.decode`` (fields, header, buffers, CRC), and reject what it rejects;
 * the SITL port's fast parse path gives the same messages as ``parse_buffer`` and leaves garbage,
   partial and corrupted input to pymavlink;
@@ -16,7 +16,7 @@ import random
 import pytest
 from pymavlink.dialects.v20 import common as M
 
-from companion.link.codec import FrameDecoder as CodecFrameDecoder, MavlinkCodec
+from mavcommon.codec import FrameDecoder as CodecFrameDecoder, MavlinkCodec
 from sitl.mavlink_endpoint import Port
 from sitl.mavwire import FrameDecoder, FrameEncoder, split_frames
 from sitl.plant import PlantConfig
@@ -128,7 +128,7 @@ def test_decoders_reject_bad_crc_and_length(sim):
 
 
 def test_signed_frame_decodes_like_pymavlink_without_key(sim):
-    from companion.link.signing import SigningKey, SigningState
+    from mavcommon.signing import SigningKey, SigningState
     key = SigningKey(bytes(range(32)))
     st = SigningState(key, 0, now_ticks=lambda: 1000)
     mav = M.MAVLink(None, srcSystem=1, srcComponent=191)

@@ -14,7 +14,7 @@ Parameter values (PARAM_VALUE / PARAM_SET ``param_value``) are exposed as their 
 so that PX4's byte-wise INT32 encoding round-trips exactly (going through a Python float would
 quiet signalling-NaN bit patterns, i.e. corrupt some negative integers).
 
-MAVLink 2 signing (optional, ``signing=`` a :class:`companion.link.signing.SigningState`): every
+MAVLink 2 signing (optional, ``signing=`` a :class:`mavcommon.signing.SigningState`): every
 frame we encode is signed; every CRC-valid frame we decode is checked (signature, per-stream
 timestamp) and dropped unless the state's policy accepts it (counted in
 :attr:`CodecStats.rejected_signature` and in the state's own ``stats``). Without ``signing`` a
@@ -32,6 +32,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as _common
 
+from mavcommon.params_file import MAV_PARAM_TYPE_REAL32
+
 #: MAVLink 2 / 1 start-of-frame markers
 STX_V2 = 0xFD
 STX_V1 = 0xFE
@@ -40,13 +42,6 @@ _IFLAG_SIGNED = 0x01
 _SIGNATURE_LEN = 13
 
 # MAV_PARAM_TYPE -> struct format of the value inside the 4-byte param_value field (byte-wise)
-MAV_PARAM_TYPE_UINT8 = 1
-MAV_PARAM_TYPE_INT8 = 2
-MAV_PARAM_TYPE_UINT16 = 3
-MAV_PARAM_TYPE_INT16 = 4
-MAV_PARAM_TYPE_UINT32 = 5
-MAV_PARAM_TYPE_INT32 = 6
-MAV_PARAM_TYPE_REAL32 = 9
 _PARAM_FORMATS = {1: "<B", 2: "<b", 3: "<H", 4: "<h", 5: "<I", 6: "<i", 9: "<f"}
 
 _SET_ATTITUDE_TARGET = struct.Struct("<I4fffffBBB")  # wire order of SET_ATTITUDE_TARGET (#82)

@@ -40,11 +40,11 @@ from collections import OrderedDict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, fields
 
-from companion.errors import ConfigError
+from mavcommon.errors import ConfigError
 
 __all__ = ["SigningKey", "SigningKeyError", "SigningState", "SigningStats", "Verdict",
            "PX4_UNSIGNED_ALLOWED", "MAX_STREAMS", "NEW_STREAM_WINDOW_TICKS", "SIGNATURE_LEN",
-           "EPOCH_2015_UNIX_S", "wall_clock_ticks", "unix_ns_to_ticks", "load_key_file",
+           "EPOCH_2015_UNIX_S", "EPOCH_US", "wall_clock_ticks", "unix_ns_to_ticks", "load_key_file",
            "signing_from_file", "apply_lockstep_signing", "is_signed_frame"]
 
 log = logging.getLogger(__name__)
@@ -59,6 +59,9 @@ TIMESTAMP_MAX = (1 << 48) - 1
 NEW_STREAM_WINDOW_TICKS = 6_000_000     # 60 s: a new stream may lag our timestamp by this much
 MAX_STREAMS = 16                        # MAVLINK_MAX_SIGNING_STREAMS of the C library
 MAX_KEY_FILE_BYTES = 1024
+#: Unix time (us) of simulated time 0: the SITL's SYSTEM_TIME is this + sim time, and in lockstep
+#: both ends take their signing timestamps from it, so signed runs stay deterministic.
+EPOCH_US = 1_767_225_600_000_000  # 2026-01-01T00:00:00Z
 
 #: Message ids PX4 accepts unsigned even when signing is required (RADIO_STATUS, ADSB_VEHICLE,
 #: COLLISION), from ``mavlink_sign_control.cpp``.
@@ -393,8 +396,6 @@ def apply_lockstep_signing(run, key: SigningKey, *, require: bool = True, link_i
     Both ends take their timestamps from simulated time (the SITL's SYSTEM_TIME epoch plus the
     simulation / companion clock), so a run stays deterministic.
     """
-    from sitl.mavlink_endpoint import EPOCH_US
-
     base = unix_ns_to_ticks(EPOCH_US * 1000)
     clock = run.clock
     run.sim.enable_signing(key, require=require if sim_require is None else sim_require,
