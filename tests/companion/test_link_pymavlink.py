@@ -16,12 +16,12 @@ from hypothesis import strategies as st
 from companion.clock import ManualClock, MonotonicClock
 from companion.errors import CommandRejected, LinkError, LinkTimeout
 from companion.link import convert
-from mavcommon.codec import MavlinkCodec
 from companion.link.factory import open_link
 from companion.link.pymavlink_link import DEFAULT_STREAM_RATES, PymavlinkLink
 from companion.link.transport import MemoryTransport
 from companion.types import (AttitudeSample, DistanceSample, ImuSample, LocalPositionSample,
                              RateThrustSetpoint, VehicleStatus)
+from mavcommon.codec import MavlinkCodec
 from fake_autopilot import FakeAutopilot, LockstepDriver, UdpFakeAutopilot, sitl_cut, sitl_port, sitl_udp
 
 S = 1_000_000_000

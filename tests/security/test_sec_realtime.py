@@ -12,10 +12,10 @@ import pytest
 
 from companion.clock import MonotonicClock
 from companion.errors import LinkTimeout
-from mavcommon.codec import MavlinkCodec
 from companion.link.pymavlink_link import PymavlinkLink
-from mavcommon.signing import SigningState
 from companion.link.transport import MemoryTransport
+from mavcommon.codec import MavlinkCodec
+from mavcommon.signing import SigningState
 from rt_harness import run_realtime
 from sec_util import KEY, write_key
 

@@ -11,12 +11,12 @@ import time
 
 import pytest
 
-from companion.link.pymavlink_link import PymavlinkLink
-from mavcommon.signing import SigningState, wall_clock_ticks
 from companion.errors import LinkError
+from companion.link.pymavlink_link import PymavlinkLink
 from companion.link.transport import UdpTransport, make_transport
-from mavcommon.codec import MavlinkCodec
 from companion.types import AttitudeSample
+from mavcommon.codec import MavlinkCodec
+from mavcommon.signing import SigningState, wall_clock_ticks
 from sec_util import KEY, OTHER_KEY, codec
 
 MAV_TYPE_QUADROTOR = 2
