@@ -21,11 +21,11 @@ _REPEATS = 2
 
 
 def _warm() -> None:
-    import companion.campaign.run  # noqa: F401 -- first import in a worker (scipy, pymavlink) is not timed
+    import harness.campaign.run  # noqa: F401 -- first import in a worker (scipy, pymavlink) is not timed
 
 
 def _throughput(n_workers: int, tasks) -> tuple[float, list[float]]:
-    from companion.campaign.engine import ClusterSpec, open_client, run_tasks
+    from harness.campaign.engine import ClusterSpec, open_client, run_tasks
 
     with open_client(ClusterSpec(n_workers=n_workers, processes=True, retries=1)) as client:
         client.run(_warm)
@@ -39,8 +39,8 @@ def _throughput(n_workers: int, tasks) -> tuple[float, list[float]]:
 
 
 def run() -> dict[str, float]:
-    from companion.campaign.envelope import default_envelope, sample_conditions
-    from companion.campaign.run import LandingSpec, RunTask
+    from harness.campaign.envelope import default_envelope, sample_conditions
+    from harness.campaign.run import LandingSpec, RunTask
     from companion.config import load_config
 
     env = default_envelope()

@@ -33,7 +33,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 def _demo_rtf() -> float:
     from companion.config import load_config
-    from companion.demo import DemoOptions, run_lockstep
+    from harness.lockstep import DemoOptions, run_lockstep
     vals = []
     for seed in range(3):
         res = asyncio.run(run_lockstep(load_config(None, {}), DemoOptions(seed=seed)))
@@ -44,7 +44,7 @@ def _demo_rtf() -> float:
 async def _realtime(backend: str, port: int, hover_s: float, prio: int) -> dict[str, float]:
     from companion.clock import MonotonicClock
     from companion.config import load_config
-    from companion.demo import stream_rates
+    from harness.lockstep import stream_rates
     from companion.link.factory import open_link
     from companion.mission import Mission
 

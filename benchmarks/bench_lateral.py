@@ -1,7 +1,7 @@
 """Issue 7 table: lateral mode vs the paper's height + attitude mode on the lockstep SITL.
 
 Every run is the real companion against the in-process SITL through MAVLink bytes
-(:class:`companion.demo.LockstepRun`), mismatch "paper" (mass +20 %, inertia -15 %, thrust
+(:class:`harness.lockstep.LockstepRun`), mismatch "paper" (mass +20 %, inertia -15 %, thrust
 coefficient -10 %, 5 mm CoM offset), 10 ms link latency, sensor noise and the paper's xi on, from
 1 m. Grid: slopes x wind (0, or 2 m/s from the north with 0.5 m/s gusts) x seeds x mode
 (``controller.lateral_enabled`` true / false).
@@ -34,7 +34,7 @@ import time
 from typing import Any
 
 from companion.config import load_config
-from companion.demo import DemoOptions, LockstepRun
+from harness.lockstep import DemoOptions, LockstepRun
 
 GROUP = "lateral"
 METRICS = ("landing_point_error_m", "tangential_speed_mps", "touchdown_attitude_error_rad", "normal_speed_mps",
@@ -66,7 +66,7 @@ def install_rewarm_at_offboard() -> None:
 
 def run_one(slope_deg: float, wind: float, seed: int, lateral: bool, landing_point: str = "takeover",
             overrides: dict | None = None) -> dict[str, Any]:
-    """One lockstep landing; returns the metrics of :func:`companion.demo.compute_metrics` + conditions."""
+    """One lockstep landing; returns the metrics of :func:`harness.metrics.compute_metrics` + conditions."""
     ov: dict[str, Any] = {"slope.roll_deg": slope_deg, "controller.lateral_enabled": lateral}
     if landing_point == "known":
         ov["estimator.landing_point_ned_m"] = [0.0, 0.0]

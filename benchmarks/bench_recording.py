@@ -177,7 +177,7 @@ def write_demo_flight(path: Path, settle_s: float = 53.0) -> bool:
     flight of control ticks at ~700 telemetry samples/s. False if the demo is not available."""
     try:
         from companion.config import load_config
-        from companion.demo import DemoOptions, run_lockstep
+        from harness.lockstep import DemoOptions, run_lockstep
         from companion.recording.mcap_recorder import McapRecorder
     except ImportError:
         return False

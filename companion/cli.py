@@ -13,13 +13,12 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import logging
-import math
 import os
 import signal
 import sys
-from typing import Any
+from importlib.metadata import entry_points
+from typing import Any, Callable
 
 from companion.errors import CompanionError
 
@@ -27,8 +26,18 @@ log = logging.getLogger("companion")
 
 EXIT_OK, EXIT_FAILSAFE, EXIT_USAGE = 0, 1, 2
 
+#: Entry-point group of extra sub-commands: each entry point is a ``register(subparsers)`` callable
+#: that adds its parsers and sets ``handler`` (``args -> exit code``) or, for a command that parses
+#: its own arguments, ``argv_handler`` (``argv after the command -> exit code``) as their defaults.
+#: The test harness registers ``demo`` and ``campaign`` this way, so the product imports none of it.
+COMMANDS_GROUP = "slope_lander.commands"
 
-def _add_common_config(p: argparse.ArgumentParser) -> None:
+#: The harness's commands, named only to say what is missing in an install without the harness.
+HARNESS_COMMANDS = ("demo", "campaign")
+
+
+def add_common_config(p: argparse.ArgumentParser) -> None:
+    """The options every flying sub-command takes (config, overrides, slope, log, live view)."""
     p.add_argument("--config", metavar="FILE", help="TOML configuration file")
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
                    help="override one config value, e.g. --set controller.rc_f_roll=30 (repeatable)")
@@ -41,7 +50,8 @@ def _add_common_config(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
 
 
-def _load_cfg(args: argparse.Namespace, extra: dict[str, Any] | None = None):
+def load_cfg(args: argparse.Namespace, extra: dict[str, Any] | None = None):
+    """The configuration from :func:`add_common_config`'s options, then ``extra`` overrides."""
     from companion.config import load_config, parse_override
     overrides = dict(parse_override(s) for s in args.set)
     if args.slope_roll_deg is not None:
@@ -55,6 +65,12 @@ def _load_cfg(args: argparse.Namespace, extra: dict[str, Any] | None = None):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``companion`` parser, with the sub-commands of the installed plugins (see :data:`COMMANDS_GROUP`)."""
+    return _build_parser()[0]
+
+
+def _build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParser]]:
+    """The parser and its sub-command parsers by name."""
     ap = argparse.ArgumentParser(prog="companion", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -76,33 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--signing-key", metavar="FILE",
                      help="MAVLink 2 signing: FILE holds the 32-byte secret as 64 hex digits (mode 600); "
                           "sign everything sent, drop unsigned / wrongly signed / replayed input")
-    _add_common_config(fly)
-
-    demo = sub.add_parser("demo", help="land on the built-in SITL in lockstep (the README's first command)")
-    demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--height", type=float, default=1.0, help="start height above the slope (m)")
-    demo.add_argument("--start", choices=["hover", "ground"], default="hover",
-                      help="hover: take over above the slope (the paper's t0); ground: arm, take off "
-                           "and reposition above the landing point with PX4's modes first")
-    demo.add_argument("--no-rc", action="store_true", help="disable the robust compensator")
-    demo.add_argument("--no-lateral", action="store_true",
-                      help="the paper's height+attitude-only controller (no horizontal position channels)")
-    demo.add_argument("--compare", action="store_true", help="run with and without RC and compare")
-    demo.add_argument("--mismatch", choices=["none", "paper"], default="none",
-                      help="paper: true mass +20%%, inertia -15%%, thrust coefficient -10%%, 5 mm CoM offset")
-    demo.add_argument("--wind", type=float, default=0.0, help="steady wind speed (m/s)")
-    demo.add_argument("--gust", type=float, default=0.0, help="gust standard deviation (m/s)")
-    demo.add_argument("--latency-ms", type=float, default=10.0, help="companion -> PX4 link latency")
-    demo.add_argument("--json", action="store_true", help="print the figures as one JSON object on the last line")
-    demo.add_argument("--campaign-run", metavar="SEED:INDEX",
-                      help="replay run INDEX of `companion campaign --seed SEED` bit for bit")
-    demo.add_argument("--envelope", metavar="FILE", help="with --campaign-run: the campaign's envelope file")
-    demo.add_argument("--seeds", type=int, metavar="N",
-                      help="run N seeds (from --seed) per variant and print the mean of every figure "
-                           "(|error| means for the signed touchdown errors); no log")
-    demo.add_argument("--signing-key", metavar="FILE",
-                      help="run the lockstep link MAVLink-2-signed with this key file (64 hex digits, mode 600)")
-    _add_common_config(demo)
+    add_common_config(fly)
+    for register in command_plugins():     # the harness's demo and campaign, when installed
+        register(sub)
 
     rp = sub.add_parser("replay", help="re-run estimator and controller on a recorded MCAP log")
     rp.add_argument("log_file", metavar="LOG.mcap")
@@ -121,13 +113,22 @@ def build_parser() -> argparse.ArgumentParser:
     pa.add_argument("--connect", metavar="URL", required=True)
     pa.add_argument("--backend", choices=["pymavlink", "mavsdk"], default="pymavlink")
 
-    cp = sub.add_parser("campaign", help="Monte Carlo landing campaign on the lockstep SITL", add_help=False)
-    cp.add_argument("rest", nargs=argparse.REMAINDER)
-
     cf = sub.add_parser("config", help="configuration helpers")
     cf.add_argument("--print-default", action="store_true", help="print the default configuration as TOML")
     cf.add_argument("--check", metavar="FILE", help="validate a configuration file")
-    return ap
+    return ap, sub.choices
+
+
+def command_plugins() -> list[Callable[[Any], None]]:
+    """The ``register`` callables of the installed :data:`COMMANDS_GROUP` entry points (none
+    without the harness); an entry point whose module is missing is skipped."""
+    out = []
+    for ep in entry_points(group=COMMANDS_GROUP):
+        try:
+            out.append(ep.load())
+        except ModuleNotFoundError as exc:   # metadata left behind by an uninstalled package
+            log.debug("sub-command plugin %s skipped: %s", ep.value, exc)
+    return out
 
 
 # ---------------------------------------------------------------------------- fly
@@ -141,7 +142,7 @@ async def _fly(args: argparse.Namespace) -> int:
         extra["link.url"] = args.connect
     if args.backend:
         extra["link.backend"] = args.backend
-    cfg = _load_cfg(args, extra)
+    cfg = load_cfg(args, extra)
     clock = MonotonicClock()
     signing_kw: dict[str, Any] = {}
     if args.signing_key:
@@ -150,8 +151,8 @@ async def _fly(args: argparse.Namespace) -> int:
                                                   backend=cfg.link.backend)
         if cfg.link.backend == "pymavlink":
             signing_kw["lock_peer"] = cfg.link.lock_peer
-    live = _open_live(args)
-    rec = _open_recorder(args.log, cfg, live=live, metadata={
+    live = open_live(args)
+    rec = open_recorder(args.log, cfg, live=live, metadata={
         "command": "fly", "url": cfg.link.url, "backend": cfg.link.backend,
         "slope_roll_deg": cfg.slope.roll_deg, "slope_pitch_deg": cfg.slope.pitch_deg,
         "takeover": args.takeover, "rc_enabled": not args.no_rc})
@@ -196,15 +197,7 @@ async def _fly(args: argparse.Namespace) -> int:
     return EXIT_FAILSAFE
 
 
-def _print_rows_json(rows: list) -> None:
-    """``--json``: the first variant's figures, the RC-off variant (``--compare``) under ``no_rc``."""
-    out = dict(rows[0][1])
-    if len(rows) > 1:
-        out["no_rc"] = rows[1][1]
-    print(json.dumps(_json_safe(out)))
-
-
-def _open_live(args: argparse.Namespace) -> Any:
+def open_live(args: argparse.Namespace) -> Any:
     """The ``--foxglove`` live view (a running server), or None. LiveViewError: one-line reason."""
     spec = getattr(args, "foxglove", None)
     if spec is None:
@@ -216,11 +209,11 @@ def _open_live(args: argparse.Namespace) -> Any:
     return live
 
 
-def _open_recorder(path: str | None, cfg, *, lockstep: bool = False, live: Any = None,
+def open_recorder(path: str | None, cfg, *, lockstep: bool = False, live: Any = None,
                    metadata: dict[str, Any] | None = None, params_files: list[str] | None = None) -> Any:
     """An MCAP recorder (or a null one without ``--log`` and ``--foxglove``), with the run's
     metadata, the params files as attachments, and the text log forwarded to ``/log``. With a
-    ``live`` view (see :func:`_open_live`) the same channels also go to the Foxglove app; without
+    ``live`` view (see :func:`open_live`) the same channels also go to the Foxglove app; without
     ``path`` only there.
 
     In lockstep nothing waits on the wall clock, so the recorder blocks instead of dropping when
@@ -251,177 +244,6 @@ def _open_recorder(path: str | None, cfg, *, lockstep: bool = False, live: Any =
     return rec
 
 
-# --------------------------------------------------------------------------- demo
-def _demo_table(rows: list[tuple[str, dict[str, Any]]]) -> str:
-    keys = [("landed_ok", "landed ok", "{}"),
-            ("touchdown_attitude_error_rad", "touchdown attitude error vs slope (mrad)", "{:.2f}", 1e3),
-            ("touchdown_roll_error_rad", "touchdown roll error (mrad)", "{:.2f}", 1e3),
-            ("height_error_at_tf_m", "height error at tf (mm)", "{:.2f}", 1e3),
-            ("roll_rmse_rad", "roll RMSE over [t0, tf] (mrad)", "{:.2f}", 1e3),
-            ("height_rmse_m", "height RMSE over [t0, tf] (mm)", "{:.2f}", 1e3),
-            ("normal_speed_mps", "normal speed at touchdown (m/s)", "{:.3f}"),
-            ("tangential_speed_mps", "tangential speed at touchdown (m/s)", "{:.3f}"),
-            ("landing_point_error_m", "landing-point error (m)", "{:.3f}"),
-            ("touchdown_time_error_s", "touchdown time - tf (ms)", "{:.1f}", 1e3),
-            ("touchdown_time_s", "touchdown time (s, sim)", "{:.3f}"),
-            ("tf_s", "planned tf (s, sim)", "{:.3f}"),
-            ("sim_s", "simulated time (s)", "{:.1f}"),
-            ("wall_s", "wall time (s)", "{:.1f}")]
-    w0 = max(len(k[1]) for k in keys)
-    head = f"{'':<{w0}}  " + "  ".join(f"{name:>12}" for name, _ in rows)
-    lines = [head, "-" * len(head)]
-    for spec in keys:
-        key, label, fmt = spec[0], spec[1], spec[2]
-        scale = spec[3] if len(spec) > 3 else None
-        cells = []
-        for _, m in rows:
-            v = m.get(key)
-            if v is None or (isinstance(v, float) and not math.isfinite(v)):
-                cells.append(f"{'—':>12}")
-            else:
-                cells.append(f"{fmt.format(v * scale if scale else v):>12}")
-        lines.append(f"{label:<{w0}}  " + "  ".join(cells))
-    return "\n".join(lines)
-
-
-def _demo(args: argparse.Namespace) -> int:
-    if args.campaign_run:
-        return _demo_campaign_run(args)
-    cfg = _load_cfg(args)
-    variants = [("RC on", True), ("RC off", False)] if args.compare else [
-        ("RC off" if args.no_rc else "RC on", not args.no_rc)]
-    if args.seeds:
-        return _demo_seeds(args, cfg, variants)
-    live = _open_live(args)
-    try:
-        return _demo_variants(args, cfg, variants, live)
-    finally:
-        if live is not None:
-            live.stop()
-
-
-def _demo_variants(args: argparse.Namespace, cfg, variants, live: Any) -> int:
-    from companion.demo import DemoOptions, run_lockstep
-
-    rows = []
-    logs: list[str] = []
-    all_ok = True
-    for i, (name, rc) in enumerate(variants):
-        opts = DemoOptions(slope_roll_deg=cfg.slope.roll_deg, slope_pitch_deg=cfg.slope.pitch_deg,
-                           height_m=args.height, seed=args.seed, rc=rc, mismatch=args.mismatch,
-                           wind_m_s=args.wind, gust_m_s=args.gust, latency_ms=args.latency_ms,
-                           start=args.start)
-        log_path = args.log
-        if log_path and len(variants) > 1 and i > 0:
-            log_path = log_path.replace(".mcap", "") + "_norc.mcap"
-        if log_path:
-            logs.append(f"{log_path} ({name})" if len(variants) > 1 else log_path)
-        run_cfg = _variant_cfg(args, cfg, rc)
-        from companion.demo import DEFAULT_PARAMS_FILE
-        rec = _open_recorder(log_path, run_cfg, lockstep=True, live=live, metadata={
-            "command": "demo", "seed": opts.seed, "slope_roll_deg": opts.slope_roll_deg,
-            "slope_pitch_deg": opts.slope_pitch_deg, "height_m": opts.height_m,
-            "mismatch": opts.mismatch, "wind_m_s": opts.wind_m_s, "gust_m_s": opts.gust_m_s,
-            "latency_ms": opts.latency_ms, "rc_enabled": rc, "start": opts.start,
-            "vehicle": "paper airframe (m 1.6 kg, l 0.28 m)"},
-            params_files=[str(DEFAULT_PARAMS_FILE)])
-        try:
-            if args.signing_key:
-                from companion.demo import LockstepRun
-                from companion.link.signing import apply_lockstep_signing, load_key_file
-                lockstep = LockstepRun(run_cfg, opts, rec)
-                apply_lockstep_signing(lockstep, load_key_file(args.signing_key),
-                                       require=run_cfg.link.require_signing)
-                res = asyncio.run(lockstep.run())
-            else:
-                res = asyncio.run(run_lockstep(run_cfg, opts, recorder=rec))
-        finally:
-            rec.close()
-        rows.append((name, res.metrics))
-        all_ok &= res.mission.ok
-        if not res.mission.ok:
-            print(f"{name}: mission aborted: {res.mission.reason}", file=sys.stderr)
-    print(f"slope-lander demo: {cfg.slope.roll_deg:g}° roll / {cfg.slope.pitch_deg:g}° pitch slope, "
-          f"from {args.height:g} m, seed {args.seed}, mismatch {args.mismatch}, wind {args.wind:g} m/s")
-    print(_demo_table(rows))
-    for log_line in logs:                     # one line per log written (--compare writes two)
-        print(f"log: {log_line}")
-    if args.json:
-        _print_rows_json(rows)
-    return EXIT_OK if all_ok else EXIT_FAILSAFE
-
-
-def _demo_campaign_run(args: argparse.Namespace) -> int:
-    """Re-fly one campaign landing from (campaign seed, run index): same conditions, same result."""
-    from companion.campaign import code_changed_since, demo_options_for, load_envelope, parse_campaign_run
-    seed, index = parse_campaign_run(args.campaign_run)
-    warn = code_changed_since(load_envelope(args.envelope))
-    if warn:
-        print(f"warning: {warn}", file=sys.stderr)
-    overrides, spec = demo_options_for(seed, index, args.envelope, rc=not args.no_rc)
-    cfg = _load_cfg(args, overrides)
-    live = _open_live(args)
-    rec = _open_recorder(args.log, cfg, lockstep=True, live=live,
-                         metadata={"command": "demo --campaign-run", "campaign_run": args.campaign_run})
-    try:
-        res = asyncio.run(spec.run(cfg, rec))
-    finally:
-        rec.close()
-        if live is not None:
-            live.stop()
-    print(f"slope-lander demo: campaign run {args.campaign_run}")
-    print(_demo_table([("run", res.metrics)]))
-    if args.json:
-        print(json.dumps(_json_safe(res.metrics)))
-    return EXIT_OK if res.mission.ok else EXIT_FAILSAFE
-
-
-def _variant_cfg(args: argparse.Namespace, cfg, rc: bool):
-    if rc:
-        return cfg
-    # the comparison wants to see how far off the paper's LQT lands without the RC, so the
-    # tracking-error failsafe (which would abort it mid-descent) is relaxed for that run
-    return _load_cfg(args, {"failsafe.max_height_error_m": 5.0, "failsafe.max_attitude_error_deg": 90.0})
-
-
-def _demo_seeds(args: argparse.Namespace, cfg, variants) -> int:
-    from companion.demo import DemoOptions, run_seeds, summarize
-
-    rows = []
-    for name, rc in variants:
-        opts = DemoOptions(slope_roll_deg=cfg.slope.roll_deg, slope_pitch_deg=cfg.slope.pitch_deg,
-                           height_m=args.height, seed=args.seed, rc=rc, mismatch=args.mismatch,
-                           wind_m_s=args.wind, gust_m_s=args.gust, latency_ms=args.latency_ms)
-        runs = run_seeds(_variant_cfg(args, cfg, rc), opts, range(args.seed, args.seed + args.seeds))
-        summ = summarize(runs)
-        for k in ("touchdown_roll_error_rad", "touchdown_attitude_error_rad", "height_error_at_tf_m",
-                  "touchdown_time_error_s"):
-            summ[k] = summ[k + "_mean_abs"]
-        rows.append((name, summ))
-    print(f"slope-lander demo: mean over seeds {args.seed}..{args.seed + args.seeds - 1}, "
-          f"{cfg.slope.roll_deg:g}° roll / {cfg.slope.pitch_deg:g}° pitch, from {args.height:g} m, "
-          f"mismatch {args.mismatch}, wind {args.wind:g} m/s, latency {args.latency_ms:g} ms "
-          f"(landed ok = fraction of runs; errors are mean |error|)")
-    print(_demo_table(rows))
-    if len(rows) == 2:
-        a, b = rows[0][1], rows[1][1]
-        for k, label in (("touchdown_roll_error_rad", "touchdown roll error"),
-                         ("height_error_at_tf_m", "height error at tf"), ("roll_rmse_rad", "roll RMSE")):
-            if a.get(k) and b.get(k):
-                print(f"{label}: RC off / RC on = {b[k] / a[k]:.1f}x")
-    if args.json:
-        _print_rows_json(rows)
-    return EXIT_OK
-
-
-def _json_safe(v: Any) -> Any:
-    if isinstance(v, dict):
-        return {k: _json_safe(x) for k, x in v.items()}
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return v
-
-
 # ------------------------------------------------------------------------- params
 async def _params(args: argparse.Namespace) -> int:
     from companion.clock import MonotonicClock
@@ -444,18 +266,23 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     # the LQT plan's small matrix work is slower with a BLAS thread pool on a 2-4 core companion
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    if argv[:1] == ["campaign"]:
-        # the campaign has its own parser (argparse's REMAINDER would not take leading options)
-        from companion.campaign import main_campaign
-        return main_campaign(argv[1:])
-    args = build_parser().parse_args(argv)
+    ap, commands = _build_parser()
+    if argv and argv[0] in HARNESS_COMMANDS and argv[0] not in commands:
+        print(f"companion {argv[0]}: the test harness is not installed (it comes with the slope-lander "
+              "source: pip install -e .)", file=sys.stderr)
+        return EXIT_USAGE
+    argv_handler = commands[argv[0]].get_default("argv_handler") if argv and argv[0] in commands else None
+    if argv_handler is not None:
+        return argv_handler(argv[1:])
+    args = ap.parse_args(argv)
     logging.basicConfig(level=getattr(args, "log_level", "WARNING"),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         if args.cmd == "fly":
             return asyncio.run(_fly(args))
-        if args.cmd == "demo":
-            return _demo(args)
+        handler = getattr(args, "handler", None)
+        if handler is not None:             # a plugin's sub-command
+            return handler(args)
         if args.cmd == "replay":
             from companion.recording.replay import main_replay
             return main_replay(argv[1:])

@@ -96,15 +96,15 @@ async def soak(args: argparse.Namespace) -> dict[str, Any]:
     clock = MonotonicClock()
     kw: dict[str, Any] = {"sysid": cfg.link.sysid, "compid": cfg.link.compid}
     if args.bench_rates:
-        from companion.demo import stream_rates
+        from harness.lockstep import stream_rates
         kw["stream_rates"] = stream_rates(cfg)
     if args.signing_key:
         from companion.link.signing import signing_from_file
         kw["signing"] = signing_from_file(args.signing_key, backend=args.backend)
     rec = None
     if args.log:
-        from companion.cli import _open_recorder
-        rec = _open_recorder(args.log, cfg, metadata={"command": "soak"})
+        from companion.cli import open_recorder
+        rec = open_recorder(args.log, cfg, metadata={"command": "soak"})
     link = open_link(cfg.link.url, backend=args.backend, clock=clock, **kw)
     mission = Mission(cfg, link, clock, **({"recorder": rec} if rec is not None else {}))
     if not args.skip_param_check:

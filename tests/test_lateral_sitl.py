@@ -14,7 +14,7 @@ import asyncio
 import pytest
 
 from companion.config import load_config
-from companion.demo import DemoOptions, LockstepRun
+from harness.lockstep import DemoOptions, LockstepRun
 
 pytestmark = pytest.mark.slow
 

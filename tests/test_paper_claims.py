@@ -16,7 +16,8 @@ import pytest
 
 from companion.config import load_config
 from companion.controller.models import discretize_zoh
-from companion.demo import DemoOptions, LockstepRun, run_seeds, summarize
+from harness.lockstep import DemoOptions, LockstepRun, run_seeds
+from harness.metrics import summarize
 
 # the paper's method: height and attitude only (no lateral channels)
 PAPER = {"controller.lateral_enabled": False}

@@ -11,7 +11,7 @@ import shlex
 
 import pytest
 
-from companion.campaign.envelope import (
+from harness.campaign.envelope import (
     CONDITIONS,
     code_changed_since,
     code_fingerprint,
@@ -20,7 +20,7 @@ from companion.campaign.envelope import (
     parse_envelope,
     sample_conditions,
 )
-from companion.campaign.run import (
+from harness.campaign.run import (
     RunFaults,
     RunTask,
     demo_options_for,
@@ -28,14 +28,14 @@ from companion.campaign.run import (
     parse_campaign_run,
     replay_campaign_run,
 )
-from companion.campaign.stats import (
+from harness.campaign.stats import (
     clopper_pearson_interval,
     mcnemar_exact_p,
     paired_comparison,
     percentiles,
     wilson_interval,
 )
-from companion.campaign.success import CATEGORICAL_SEVERITY, NO_TOUCHDOWN_SEVERITY, Failure, evaluate_success
+from harness.campaign.success import CATEGORICAL_SEVERITY, NO_TOUCHDOWN_SEVERITY, Failure, evaluate_success
 from companion.config import load_config
 from companion.errors import ConfigError
 
@@ -255,7 +255,7 @@ def test_hanging_run_is_timed_out_and_recorded(cfg, monkeypatch):
     assert 0.9 < row["run_wall_s"] < 2.5
     # a run that does not stop within the grace period is left behind and flagged (the campaign
     # then restarts its worker); the row still comes back on time
-    monkeypatch.setattr("companion.campaign.run.WALL_TIMEOUT_GRACE_S", 0.1)
+    monkeypatch.setattr("harness.campaign.run.WALL_TIMEOUT_GRACE_S", 0.1)
     row = execute_run(_task(cfg, wall_timeout_s=0.2, faults=RunFaults(hang_s=1.0)))
     assert row["status"] == "wall_timeout" and row["zombie"] is True and row["run_wall_s"] < 0.9
 
@@ -272,7 +272,7 @@ def test_sim_time_limit_and_errors_are_recorded(cfg):
 # ----------------------------------------------------------------------------- campaigns (Dask)
 def test_tiny_campaign_writes_csv_summary_plots_and_json(tmp_path, capsys):
     pytest.importorskip("distributed")
-    from companion.campaign import main_campaign
+    from harness.campaign import main_campaign
 
     out = tmp_path / "c"
     rc = main_campaign(["--runs", "3", "--seed", "5", "--out", str(out), "--in-process", "--workers", "1",
@@ -300,18 +300,18 @@ def test_tiny_campaign_writes_csv_summary_plots_and_json(tmp_path, capsys):
     assert float(rows[1]["mass_factor"]) == want.mass_factor      # repr-exact floats
     # the replay command of a run reproduces its row bit for bit
     cmd = shlex.split(rows[2]["replay"])
-    assert cmd[:4] in (["python", "-m", "companion.campaign", "--replay"],
-                       ["companion", "demo", "--campaign-run", "5:2"])
-    if cmd[0] == "python":
-        assert main_campaign(cmd[3:] + ["--json"]) in (0, 1)
-        replayed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-        diff = [k for k, v in replayed.items() if k not in NONDETERMINISTIC and not _csv_eq(rows[2][k], v)]
-        assert diff == []
+    assert cmd[:4] == ["companion", "demo", "--campaign-run", "5:2"]
+    from companion.cli import main
+    assert main(cmd[1:] + ["--json"]) in (0, 1)
+    replayed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    shared = [k for k in replayed if k in rows[2] and k not in NONDETERMINISTIC]
+    assert "touchdown_attitude_error_rad" in shared and "sim_s" in shared
+    assert [k for k in shared if not _csv_eq(rows[2][k], replayed[k])] == []
 
 
 def test_sweep_runs_the_same_seeds_per_value(tmp_path, capsys):
     pytest.importorskip("distributed")
-    from companion.campaign import main_campaign
+    from harness.campaign import main_campaign
 
     out = tmp_path / "s"
     rc = main_campaign(["--runs", "2", "--seed", "9", "--out", str(out), "--in-process", "--workers", "1",
@@ -333,7 +333,7 @@ def test_sweep_runs_the_same_seeds_per_value(tmp_path, capsys):
 
 
 def test_campaign_usage_errors_exit_2(tmp_path, capsys):
-    from companion.campaign import main_campaign
+    from harness.campaign import main_campaign
     assert main_campaign(["--runs", "2"]) == 2                                  # no --out
     assert main_campaign(["--runs", "2", "--out", str(tmp_path), "--sweep", "nope"]) == 2
     bad = tmp_path / "env.toml"
@@ -344,7 +344,7 @@ def test_campaign_usage_errors_exit_2(tmp_path, capsys):
 
 def test_worker_process_death_loses_only_its_run_and_is_retried(tmp_path, cfg):
     pytest.importorskip("distributed")
-    from companion.campaign.engine import ClusterSpec, open_client, run_tasks
+    from harness.campaign.engine import ClusterSpec, open_client, run_tasks
 
     flag = tmp_path / "crashed"
     tasks = [_task(cfg, index=0, faults=RunFaults(crash_once_file=str(flag))), _task(cfg, index=1)]
@@ -356,7 +356,7 @@ def test_worker_process_death_loses_only_its_run_and_is_retried(tmp_path, cfg):
 
 
 def test_report_on_synthetic_rows_without_any_touchdown(tmp_path):
-    from companion.campaign.report import summarize, summary_markdown, write_csv, write_plots
+    from harness.campaign.report import summarize, summary_markdown, write_csv, write_plots
 
     env = default_envelope()
     rows = []

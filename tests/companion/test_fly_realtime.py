@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import pathlib
+import socket
 import subprocess
 import sys
 import time
@@ -15,24 +16,37 @@ ROOT = pathlib.Path(__file__).resolve().parents[2]
 PARAMS = ROOT / "firmware_params" / "slope_lander_all.params"
 
 
+def _free_udp_ports(n: int) -> list[int]:
+    """``n`` distinct ports the OS hands out for port 0 (free now; the processes bind them next)."""
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    for s in socks:
+        s.bind(("127.0.0.1", 0))
+    ports = [s.getsockname()[1] for s in socks]
+    for s in socks:
+        s.close()
+    return ports
+
+
 @pytest.mark.realtime
 @pytest.mark.slow
-@pytest.mark.parametrize("backend,instance", [("pymavlink", 4), ("mavsdk", 6)])
-def test_fly_takeover_lands_in_real_time_over_udp(tmp_path, backend, instance):
+@pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
+def test_fly_takeover_lands_in_real_time_over_udp(tmp_path, backend):
     # Both processes run in real time on a shared 2-core machine: under load (load average > 3
     # seen here) the SITL process itself was starved for ~100 ms, which the default 0.1 s
     # staleness failsafe rightly catches; widened here because the gap is the test bench's.
     extra = ["--set", "failsafe.stale_telemetry_s=0.3"]
     result = tmp_path / "result.json"
     log = tmp_path / "flight.mcap"
+    sitl_port, companion_port = _free_udp_ports(2)    # PX4's offboard link, on free ports
     sitl = subprocess.Popen([sys.executable, "-m", "sitl", "--start", "hover", "--height", "1",
-                             "--slope-roll-deg", "10", "--instance", str(instance), "--no-gcs",
+                             "--slope-roll-deg", "10", "--offboard-local-port", str(sitl_port),
+                             "--offboard-port", str(companion_port), "--no-gcs",
                              "--params", str(PARAMS), "--result", str(result), "--duration", "60"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         time.sleep(1.0)
         fly = subprocess.run([sys.executable, "-m", "companion", "fly", "--takeover",
-                              "--connect", f"udpin://0.0.0.0:{14540 + instance}", "--backend", backend,
+                              "--connect", f"udpin://0.0.0.0:{companion_port}", "--backend", backend,
                               "--slope-roll-deg", "10", "--log", str(log), *extra],
                              capture_output=True, text=True, timeout=60)
         assert fly.returncode == 0, fly.stderr[-2000:]

@@ -11,7 +11,7 @@ import struct
 import pytest
 
 from companion.config import load_config
-from companion.demo import DemoOptions, LockstepRun
+from harness.lockstep import DemoOptions, LockstepRun
 from sitl.commander import Mode
 
 

@@ -106,7 +106,7 @@ def test_dead_worker_is_a_worker_error_not_a_hang() -> None:
 
 def test_lockstep_mission_plans_lead_s_before_t0_and_lands() -> None:
     """The mission sends ``plan`` (snapshot for t0 = now + lead) and then ``land`` at t0."""
-    from companion.demo import DemoOptions, LockstepRun
+    from harness.lockstep import DemoOptions, LockstepRun
 
     cfg = load_config(None, {"mission.plan_lead_s": 0.3})
     seen: dict[str, float] = {}

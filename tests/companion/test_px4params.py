@@ -671,7 +671,7 @@ def test_expected_for_preflight_takes_custom_gains():
 # --------------------------------------------------------------------------- SITL end to end
 # The real pymavlink link (companion.link.factory.open_link) talks real MAVLink bytes to the
 # in-process SITL (sitl.sim.Simulation) over an in-memory transport, in lockstep: the driver steps
-# the simulation (1 ms) up to the companion clock's next deadline, as companion.demo does.
+# the simulation (1 ms) up to the companion clock's next deadline, as harness.lockstep does.
 
 
 def _sitl_available() -> bool:

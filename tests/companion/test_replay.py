@@ -490,7 +490,7 @@ def test_report_of_truncated_log_and_bad_input(flight, tmp_path, capsys):
 def _demo_available() -> bool:
     try:
         import companion.controller.pipeline  # noqa: F401
-        import companion.demo  # noqa: F401
+        import harness.lockstep  # noqa: F401
         import sitl.sim  # noqa: F401
         from companion.config import AppConfig
         AppConfig()

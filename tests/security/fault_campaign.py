@@ -35,7 +35,7 @@ def _rank(o: str) -> int:
 
 
 def lockstep_scenarios():
-    from companion.faultproxy import FaultSpec
+    from harness.faultproxy import FaultSpec
     both = lambda sp: (sp, sp)  # noqa: E731
     return {
         "none (signed baseline)": dict(specs=both(FaultSpec())),
@@ -58,8 +58,8 @@ def run_lockstep_one(name: str, sc: dict, seed: int) -> dict:
     import asyncio
 
     from companion.config import load_config
-    from companion.demo import DemoOptions, LockstepRun
-    from companion.faultproxy import FaultSpec, LockstepFaults
+    from harness.faultproxy import FaultSpec, LockstepFaults
+    from harness.lockstep import DemoOptions, LockstepRun
     from companion.link.signing import apply_lockstep_signing
     from sec_util import FAILSAFE_PARAMS, KEY, PhaseTrigger, finish, stall_companion
 
@@ -95,7 +95,7 @@ def run_lockstep_one(name: str, sc: dict, seed: int) -> dict:
 
 
 def realtime_scenarios():
-    from companion.faultproxy import FaultSpec
+    from harness.faultproxy import FaultSpec
     return {
         "none (signed, real time)": {},
         "proxy drop 10%": dict(up=FaultSpec(drop=0.1), down=FaultSpec(drop=0.1)),

@@ -331,7 +331,7 @@ def _sample_log() -> bytes:
     import asyncio
 
     from companion.config import load_config
-    from companion.demo import DemoOptions, LockstepRun
+    from harness.lockstep import DemoOptions, LockstepRun
     from companion.recording.mcap_recorder import McapRecorder
 
     path = _tmpfile(b"", ".mcap")

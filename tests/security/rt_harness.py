@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.faultproxy import FaultSpec, UdpFaultProxy
+from harness.faultproxy import FaultSpec, UdpFaultProxy
 from sec_util import classify
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from companion.config import load_config
-from companion.demo import DemoOptions, LockstepRun
-from companion.faultproxy import FaultInjector, FaultSpec, LockstepFaults
+from harness.faultproxy import FaultInjector, FaultSpec, LockstepFaults
+from harness.lockstep import DemoOptions, LockstepRun
 from companion.link.signing import apply_lockstep_signing
 from sec_util import FAILSAFE_PARAMS, KEY, PhaseTrigger, finish, run_lockstep, stall_companion
 

@@ -17,7 +17,7 @@ import pytest
 from pymavlink.dialects.v20 import common as M
 
 from companion.config import load_config
-from companion.demo import DemoOptions, LockstepRun
+from harness.lockstep import DemoOptions, LockstepRun
 from companion.link.codec import MavlinkCodec
 from companion.link.signing import SigningState, apply_lockstep_signing
 from sec_util import (KEY, KEY_HEX, OTHER_KEY, codec, disarm_force, finish, resign_with_timestamp,

@@ -32,16 +32,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from companion.campaign.envelope import (
+from companion.config import AppConfig, SlopeConfig
+from harness.campaign.envelope import (
     Conditions,
     Envelope,
     check_seed_index,
     load_envelope,
     sample_conditions,
 )
-from companion.campaign.success import DEFAULT_CRITERIA, Failure, SuccessCriteria, evaluate_success
-from companion.config import AppConfig, SlopeConfig
-from companion.demo import DemoOptions, DemoResult, LockstepRun
+from harness.campaign.success import DEFAULT_CRITERIA, Failure, SuccessCriteria, evaluate_success
+from harness.lockstep import DemoOptions, DemoResult, LockstepRun
 
 log = logging.getLogger(__name__)
 

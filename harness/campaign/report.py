@@ -10,8 +10,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from companion.campaign.envelope import CONDITIONS, Envelope
-from companion.campaign.stats import (
+from harness.campaign.envelope import CONDITIONS, Envelope
+from harness.campaign.stats import (
     clopper_pearson_interval,
     edge_analysis,
     failure_drivers,
@@ -19,7 +19,7 @@ from companion.campaign.stats import (
     percentiles,
     wilson_interval,
 )
-from companion.campaign.success import DEFAULT_CRITERIA, RUN_FAILURES, Failure, SuccessCriteria
+from harness.campaign.success import DEFAULT_CRITERIA, RUN_FAILURES, Failure, SuccessCriteria
 
 ID_COLUMNS = ("campaign_seed", "index", "variant", "rc", "sim_seed", "status", "success", "failures",
               "severity", "reason")
@@ -150,7 +150,7 @@ def _f(v: Any) -> float:
 def summarize(rows: Sequence[Mapping[str, Any]], envelope: Envelope, *, confidence: float = 0.95,
               worst: int = 10, variants: Sequence[tuple[str, Any]] = (), sweep_key: str | None = None,
               criteria: SuccessCriteria = DEFAULT_CRITERIA, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """The campaign summary (JSON-able after :func:`json_safe`): pooled success rate and CIs, failure
+    """The campaign summary (JSON-able after :func:`~harness.metrics.json_safe`): pooled success rate and CIs, failure
     counts, percentiles of every metric, the envelope's edge, the worst runs, and per sweep variant
     its own figures plus a paired comparison against the first variant."""
     out: dict[str, Any] = dict(rate_block(rows, confidence))
@@ -187,18 +187,6 @@ def summarize(rows: Sequence[Mapping[str, Any]], envelope: Envelope, *, confiden
     if extra:
         out.update(extra)
     return out
-
-
-def json_safe(v: Any) -> Any:
-    if isinstance(v, dict):
-        return {str(k): json_safe(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [json_safe(x) for x in v]
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if hasattr(v, "item") and not isinstance(v, (str, bytes)):   # numpy scalars
-        return json_safe(v.item())
-    return v
 
 
 def _fmt(v: Any, scale: float = 1.0, digits: int = 3) -> str:

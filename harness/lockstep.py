@@ -1,10 +1,12 @@
-"""``companion demo``: the in-process SITL in lockstep, flown by the real companion over real MAVLink bytes.
+"""The lockstep run: a companion mission flying the in-process SITL over real MAVLink bytes.
 
-The driver advances the simulation one physics step (1 ms) at a time until the companion's next
-clock deadline, delivering every byte the autopilot emits to the companion's in-memory transport
-(and every byte the companion writes to the autopilot). Then it moves the companion's
-:class:`~companion.clock.ManualClock` to the simulation time and lets the event loop settle.
-The run is deterministic for a given seed.
+:class:`LockstepRun` wires the companion's :class:`~companion.mission.Mission` and pymavlink link
+to a :class:`sitl.sim.Simulation` through an in-memory byte pipe. The driver advances the
+simulation one physics step (1 ms) at a time up to the companion's next clock deadline, delivering
+every byte the autopilot emits to the companion's transport (and every byte the companion writes
+to the autopilot), then moves the companion's :class:`~companion.clock.ManualClock` to the
+simulation time and lets the event loop settle. Nothing waits on the wall clock, so a run is
+deterministic for a given seed; the demo, the campaign and the closed-loop tests all fly this way.
 """
 
 from __future__ import annotations
@@ -24,6 +26,10 @@ from companion.config import AppConfig
 from companion.core import Phase, TickResult
 from companion.mission import Mission, MissionResult, Outcome, param_preflight
 from companion.recording.base import NullRecorder, Recorder
+from harness.metrics import compute_metrics
+from sitl.plant import PlantConfig
+from sitl.sim import SimConfig, Simulation
+from sitl.vehicle import mismatch_paper, paper_vehicle
 
 
 @dataclass(frozen=True)
@@ -67,10 +73,6 @@ DEFAULT_PARAMS_FILE = Path(__file__).resolve().parent.parent / "firmware_params"
 
 
 def build_sim(opts: DemoOptions, param_overrides: dict[str, float] | None = None):
-    from sitl.plant import PlantConfig
-    from sitl.sim import SimConfig, Simulation
-    from sitl.vehicle import mismatch_paper, paper_vehicle
-
     nominal = paper_vehicle()
     true = mismatch_paper(nominal) if opts.mismatch == "paper" else None
     kw: dict[str, Any] = dict(nominal=nominal, true=true, slope_roll_deg=opts.slope_roll_deg,
@@ -261,61 +263,10 @@ async def run_lockstep(cfg: AppConfig, opts: DemoOptions, recorder: Recorder | N
     return await LockstepRun(cfg, opts, recorder, **kw).run()
 
 
-def compute_metrics(mres: MissionResult, truth: dict[str, Any], tr: dict[str, np.ndarray],
-                    sim_s: float, wall_s: float) -> dict[str, Any]:
-    nan = float("nan")
-    m: dict[str, Any] = {
-        "landed_ok": bool(truth.get("landed_ok", False)) and mres.ok,
-        "mission_ok": mres.ok, "mission_reason": mres.reason,
-        "touchdown_time_s": truth.get("touchdown_time_s"),
-        "touchdown_attitude_error_rad": truth.get("attitude_error_rad"),
-        "touchdown_roll_error_rad": truth.get("roll_error_rad"),
-        "touchdown_pitch_error_rad": truth.get("pitch_error_rad"),
-        "normal_speed_mps": truth.get("normal_speed_mps"),
-        "tangential_speed_mps": truth.get("tangential_speed_mps"),
-        "landing_point_error_m": truth.get("landing_point_error_m"),
-        "leg_spread_m": truth.get("leg_spread_m"),
-        "slid_m": truth.get("slid_m"), "tipped": truth.get("tipped"),
-        "t0_s": mres.t0_s, "tf_s": mres.tf_s,
-        "touchdown_time_error_s": (truth["touchdown_time_s"] - mres.tf_s
-                                   if truth.get("touchdown_time_s") is not None and mres.tf_s is not None
-                                   else None),
-        "sim_s": sim_s, "wall_s": wall_s, "rtf": sim_s / wall_s if wall_s > 0 else nan,
-        "loop_ticks": mres.loop.ticks, "loop_missed_ticks": mres.loop.missed,
-        "estimator_rejected": sum(mres.rejected.values()),
-    }
-    t = tr.get("t", np.zeros(0))
-    if mres.t0_s is not None and mres.tf_s is not None and t.size:
-        w = (t >= mres.t0_s) & (t <= mres.tf_s)
-        if w.any():
-            m["roll_rmse_rad"] = float(np.sqrt(np.nanmean((tr["roll"][w] - tr["ref_roll"][w]) ** 2)))
-            m["height_rmse_m"] = float(np.sqrt(np.nanmean((tr["height"][w] - tr["ref_height"][w]) ** 2)))
-        k = int(np.searchsorted(t, mres.tf_s))
-        k = min(max(k - 1, 0), t.size - 1)
-        m["height_error_at_tf_m"] = float(tr["height"][k] - tr["ref_height"][k])
-        m["roll_error_at_tf_rad"] = float(tr["roll"][k] - tr["ref_roll"][k])
-    for key in ("roll_rmse_rad", "height_rmse_m", "height_error_at_tf_m"):
-        m.setdefault(key, nan)
-    return m
-
-
 def run_seeds(cfg: AppConfig, opts: DemoOptions, seeds: range | list[int]) -> list[dict[str, Any]]:
     """One lockstep landing per seed (same options otherwise); returns their metrics."""
     out = []
     for seed in seeds:
         res = asyncio.run(run_lockstep(cfg, dataclasses.replace(opts, seed=seed)))
         out.append(res.metrics)
-    return out
-
-
-def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """Mean of every numeric metric over runs (NaN-aware), plus counts; booleans become rates."""
-    keys = [k for k, v in rows[0].items() if isinstance(v, (int, float)) or v is None]
-    out: dict[str, Any] = {"runs": len(rows)}
-    for k in keys:
-        vals = np.array([float(r[k]) if r.get(k) is not None else np.nan for r in rows], dtype=float)
-        out[k] = float(np.nanmean(vals)) if np.isfinite(vals).any() else float("nan")
-        if k in ("touchdown_roll_error_rad", "touchdown_attitude_error_rad", "height_error_at_tf_m",
-                 "touchdown_time_error_s"):
-            out[k + "_mean_abs"] = float(np.nanmean(np.abs(vals))) if np.isfinite(vals).any() else float("nan")
     return out

@@ -159,7 +159,7 @@ class Envelope:
 
 
 def _default_text() -> str:
-    return resources.files("companion.campaign").joinpath(DEFAULT_ENVELOPE_NAME).read_text()
+    return resources.files("harness.campaign").joinpath(DEFAULT_ENVELOPE_NAME).read_text()
 
 
 def parse_envelope(text: str, source: str = "<string>", base: Envelope | None = None) -> Envelope:
@@ -230,7 +230,7 @@ def _parse_range(key: str, value: Any) -> tuple[float, float]:
 
 @functools.lru_cache(maxsize=1)
 def default_envelope() -> Envelope:
-    """The shipped defaults (``companion/campaign/envelope.toml``)."""
+    """The shipped defaults (``harness/campaign/envelope.toml``)."""
     return _parse(_loads(_default_text(), "<shipped default>"), "<default>", None)
 
 
@@ -286,14 +286,15 @@ def sample_conditions(seed: int, index: int, envelope: Envelope) -> Conditions:
 
 
 def code_fingerprint() -> str:
-    """SHA-256 (first 16 hex digits) over the source of the ``companion`` and ``sitl`` packages
-    (every ``*.py``, by relative path): equal fingerprints = the same landing code."""
+    """SHA-256 (first 16 hex digits) over the source of the ``companion``, ``sitl`` and ``harness``
+    packages (every ``*.py``, by relative path): equal fingerprints = the same landing code."""
     import hashlib
 
     import companion
+    import harness
     import sitl
     h = hashlib.sha256()
-    for pkg in (companion, sitl):
+    for pkg in (companion, sitl, harness):
         root = Path(pkg.__file__).resolve().parent
         for f in sorted(root.rglob("*.py")):
             h.update(str(f.relative_to(root.parent)).encode())

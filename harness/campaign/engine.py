@@ -6,7 +6,7 @@
   project installed at the same version: tasks are pickled by reference);
 * ``processes=False``: the LocalCluster's workers are threads of this process (tests, debugging).
 
-Every landing is one task (:func:`companion.campaign.run.execute_run`). Robustness:
+Every landing is one task (:func:`harness.campaign.run.execute_run`). Robustness:
 
 * a worker process that dies loses only the task it was running; the scheduler reschedules it on
   another worker, up to ``distributed.scheduler.allowed-failures`` times (set to ``retries`` on a
@@ -29,9 +29,9 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from companion.campaign.run import RunTask, base_row, execute_run, finish_row
-from companion.campaign.success import Failure
 from companion.errors import CompanionError
+from harness.campaign.run import RunTask, base_row, execute_run, finish_row
+from harness.campaign.success import Failure
 
 log = logging.getLogger(__name__)
 

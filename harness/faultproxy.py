@@ -7,11 +7,11 @@ flipped (corrupted), delayed (fixed + uniform jitter), or swallowed during a lin
 run is reproducible from its seed.
 
 - Lockstep: :class:`LockstepFaults` provides ``uplink_filter`` / ``downlink_filter`` / ``on_step``
-  for :class:`companion.demo.LockstepRun` (delayed chunks are delivered from ``on_step``).
+  for :class:`harness.lockstep.LockstepRun` (delayed chunks are delivered from ``on_step``).
 - Real time: :class:`UdpFaultProxy` sits between ``sitl`` and ``companion fly`` on loopback::
 
       sitl --offboard-port P --offboard-local-port L     (the SITL sends to the proxy at P)
-      python -m companion.faultproxy --listen P --sitl L --companion C --drop 0.05 ...
+      python -m harness.faultproxy --listen P --sitl L --companion C --drop 0.05 ...
       companion fly --connect udpin://127.0.0.1:C
 
   It also reads the autopilot's HEARTBEATs passing through, so a cut can be armed at a phase:
@@ -171,7 +171,7 @@ class FaultInjector:
 
 
 class LockstepFaults:
-    """Hooks for :class:`companion.demo.LockstepRun`: pass ``uplink_filter=f.uplink``,
+    """Hooks for :class:`harness.lockstep.LockstepRun`: pass ``uplink_filter=f.uplink``,
     ``downlink_filter=f.downlink``, ``on_step=f.on_step``.
 
     ``then`` (optional) is called from ``on_step`` as well, e.g. to arm a cut at a landing phase
@@ -364,7 +364,7 @@ def _spec(args: argparse.Namespace, prefix: str) -> FaultSpec:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m companion.faultproxy", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m harness.faultproxy", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--listen", type=int, required=True, help="UDP port the SITL sends to")
     ap.add_argument("--sitl", type=int, required=True, help="the SITL's local UDP port")

@@ -6,8 +6,8 @@ remote scheduler), :mod:`.stats` (confidence intervals, percentiles, paired comp
 :mod:`.report` (CSV, summary, plots), :mod:`.cli` (``main_campaign``).
 """
 
-from companion.campaign.cli import main_campaign
-from companion.campaign.envelope import (
+from harness.campaign.cli import main_campaign
+from harness.campaign.envelope import (
     Conditions,
     Envelope,
     code_changed_since,
@@ -15,14 +15,14 @@ from companion.campaign.envelope import (
     load_envelope,
     sample_conditions,
 )
-from companion.campaign.run import (
+from harness.campaign.run import (
     LandingSpec,
     demo_options_for,
     execute_run,
     parse_campaign_run,
     replay_campaign_run,
 )
-from companion.campaign.success import Failure, SuccessCriteria, Verdict, evaluate_success
+from harness.campaign.success import Failure, SuccessCriteria, Verdict, evaluate_success
 
 __all__ = ["Conditions", "Envelope", "code_changed_since", "code_fingerprint", "Failure", "LandingSpec", "SuccessCriteria", "Verdict",
            "demo_options_for", "evaluate_success", "execute_run", "load_envelope", "main_campaign",

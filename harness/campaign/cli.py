@@ -6,7 +6,7 @@ with conditions drawn from the envelope (a TOML file; the shipped defaults: slop
 with gusts, sensor noise x0.5-2, latency 0-30 ms, start height 0.7-1.5 m, attitude / rate kick at
 t0, yaw misalignment +-15 deg), seeded from (--seed, run index): the same seed gives the same
 conditions and the same landings. Success is judged on the SITL's ground truth
-(companion.campaign.success).
+(harness.campaign.success).
 
 Writes to --out: runs.csv (one row per run: seed, conditions, verdict, metrics, replay command),
 summary.json / summary.md (success rate with Wilson and Clopper-Pearson intervals, p50/p95/p99 of
@@ -38,8 +38,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from companion.campaign.engine import ClusterSpec, EngineError, n_workers_of, open_client, run_tasks
-from companion.campaign.envelope import (
+from companion.config import AppConfig, load_config, parse_override
+from companion.errors import CompanionError, ConfigError
+from harness.campaign.engine import ClusterSpec, EngineError, n_workers_of, open_client, run_tasks
+from harness.campaign.envelope import (
     CONDITIONS,
     Envelope,
     code_changed_since,
@@ -47,18 +49,16 @@ from companion.campaign.envelope import (
     load_envelope,
     sample_conditions,
 )
-from companion.campaign.progress import Progress, format_duration
-from companion.campaign.report import (
-    json_safe,
+from harness.campaign.progress import Progress, format_duration
+from harness.campaign.report import (
     summarize,
     summary_markdown,
     write_csv,
     write_parquet,
     write_plots,
 )
-from companion.campaign.run import LandingSpec, RunTask, parse_campaign_run, replay_campaign_run
-from companion.config import AppConfig, load_config, parse_override
-from companion.errors import CompanionError, ConfigError
+from harness.campaign.run import LandingSpec, RunTask, parse_campaign_run, replay_campaign_run
+from harness.metrics import demo_table, json_safe
 
 log = logging.getLogger(__name__)
 
@@ -169,25 +169,14 @@ def build_variants(args: argparse.Namespace, out: Path) -> tuple[list[Variant], 
 
 
 # --------------------------------------------------------------------------- replay command
-def demo_supports_campaign_run() -> bool:
-    """True once ``companion demo`` has ``--campaign-run`` (then replay commands use it)."""
-    try:
-        from companion.cli import build_parser as app_parser
-        p = app_parser()
-        sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))  # noqa: SLF001
-        demo = sub.choices["demo"]
-        return any("--campaign-run" in a.option_strings for a in demo._actions)  # noqa: SLF001
-    except Exception:  # noqa: BLE001 -- the app CLI is someone else's: never break a campaign over it
-        return False
-
-
 def replay_command(seed: int, index: int, variant: Variant, config: str | None, *,
-                   demo_form: bool) -> str:
-    """The exact command that re-runs one landing of the campaign, bit for bit."""
+                   demo_form: bool = True) -> str:
+    """The exact command that re-runs one landing of the campaign, bit for bit (``companion demo
+    --campaign-run``, or with ``demo_form=False`` this module's ``--replay``)."""
     if demo_form:
         cmd = ["companion", "demo", "--campaign-run", f"{seed}:{index}"]
     else:
-        cmd = ["python", "-m", "companion.campaign", "--replay", f"{seed}:{index}"]
+        cmd = ["python", "-m", "harness.campaign", "--replay", f"{seed}:{index}"]
     cmd += ["--envelope", str(variant.envelope_file.resolve())]
     if config:
         cmd += ["--config", str(Path(config).resolve())]
@@ -219,11 +208,7 @@ def _replay(args: argparse.Namespace) -> int:
     print(f"campaign run {seed}:{index}: slope {c.slope_roll_deg:.2f}° roll / {c.slope_pitch_deg:.2f}° pitch, "
           f"from {c.start_height_m:.2f} m, mass x{c.mass_factor:.3f}, thrust coeff x{c.thrust_coeff_factor:.3f}, "
           f"CoM offset {1e3 * c.com_offset_m:.1f} mm, wind {c.wind_speed_m_s:.2f} m/s, latency {c.latency_ms:.1f} ms")
-    try:
-        from companion.cli import _demo_table  # noqa: PLC0415 -- the demo's own table
-        print(_demo_table([(f"run {index}", res.metrics)]))
-    except ImportError:
-        pass
+    print(demo_table([(f"run {index}", res.metrics)]))
     verdict = "SUCCESS" if row["success"] else f"FAILURE ({row['failures']})"
     print(f"verdict: {verdict}" + (f"; {row['reason']}" if row.get("reason") else ""))
     if args.log:
@@ -255,7 +240,6 @@ def _campaign(args: argparse.Namespace) -> int:
     tasks = [RunTask(LandingSpec(args.seed, i, sample_conditions(args.seed, i, v.envelope), v.envelope.max_sim_s,
                                  v.rc), v.cfg, v.label, args.timeout_s)
              for v in variants for i in indices]
-    demo_form = demo_supports_campaign_run()
     by_label = {v.label: v for v in variants}
     t_start = time.perf_counter()
     progress = Progress(len(tasks), enabled=not args.no_progress)
@@ -270,7 +254,7 @@ def _campaign(args: argparse.Namespace) -> int:
     order = {v.label: j for j, v in enumerate(variants)}
     rows.sort(key=lambda r: (order.get(r["variant"], 0), r["index"]))
     for r in rows:
-        r["replay"] = replay_command(args.seed, r["index"], by_label[r["variant"]], args.config, demo_form=demo_form)
+        r["replay"] = replay_command(args.seed, r["index"], by_label[r["variant"]], args.config)
     run_s = t_done - t_submit
     extra = {
         "seed": args.seed, "first_index": args.first_index, "runs_requested": len(tasks),
