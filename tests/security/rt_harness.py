@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 import firmware_params
-from companion.faultproxy import FaultSpec, UdpFaultProxy
+from harness.faultproxy import FaultSpec, UdpFaultProxy
 from sec_util import classify
 
 PARAMS = firmware_params.path(firmware_params.ALL_PARAMS)
