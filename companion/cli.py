@@ -156,7 +156,8 @@ async def _fly(args: argparse.Namespace) -> int:
         "slope_roll_deg": cfg.slope.roll_deg, "slope_pitch_deg": cfg.slope.pitch_deg,
         "takeover": args.takeover, "rc_enabled": not args.no_rc})
     link = open_link(cfg.link.url, backend=cfg.link.backend, clock=clock,
-                     sysid=cfg.link.sysid, compid=cfg.link.compid, **signing_kw)
+                     sysid=cfg.link.sysid, compid=cfg.link.compid,
+                     heartbeat_timeout_s=cfg.link.heartbeat_timeout_s, **signing_kw)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     mission = Mission(cfg, link, clock, recorder=rec, rc_enabled=not args.no_rc, stop=stop)

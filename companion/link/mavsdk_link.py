@@ -15,12 +15,9 @@ Design
   ``time_boot_ms`` itself and sends ``q = [0, 0, 0, 0]``; ``t_boot_ms`` is ignored here.
 * Telemetry (``telemetry="direct"``, default): every received message comes through one
   ``MavlinkDirect.subscribe_message("")`` subscription as JSON and is converted by the same
-  functions as the pymavlink backend (exact ``time_boot_ms``, HIGHRES_IMU, DISTANCE_SENSOR
-  orientation, HEARTBEAT custom_mode). ``telemetry="plugins"`` uses the Telemetry plugin's streams
-  instead (attitude_euler + attitude_angular_velocity_body, position_velocity_ned, imu,
-  distance_sensor, armed/flight_mode/landed_state); those carry no autopilot timestamp for
-  position and distance, so their ``t_boot_s`` is the newest attitude/imu timestamp seen, and
-  ``VehicleStatus.custom_mode`` is rebuilt from FlightMode (``system_status`` is then 0).
+  handlers as the pymavlink backend (:mod:`companion.link.link_core`: exact ``time_boot_ms``,
+  HIGHRES_IMU, DISTANCE_SENSOR orientation, HEARTBEAT custom_mode). ``telemetry="plugins"`` uses
+  the Telemetry plugin's streams instead (:mod:`companion.link.mavsdk_plugins`).
 * Results: MAVSDK folds TEMPORARILY_REJECTED and DENIED into COMMAND_DENIED; the real
   MAV_RESULT is taken from the COMMAND_ACK seen by MavlinkDirect (it is delivered before the
   plugin callback, on the same MAVSDK thread) so :class:`CommandRejected` carries it.
@@ -45,19 +42,21 @@ from collections import deque
 from types import SimpleNamespace
 from typing import Any, Callable, Mapping
 
-from companion.clock import Clock, MonotonicClock
+from companion.clock import Clock
 from companion.errors import CommandRejected, LinkError, LinkTimeout
 from companion.link import convert
 from companion.link.base import (PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_AUTO_TAKEOFF, PX4_MAIN_AUTO,
-                                 PX4_MAIN_OFFBOARD, MessageListener, Sample, SampleListener)
-from companion.link.pymavlink_link import DEFAULT_STREAM_RATES, command_name, result_name
+                                 PX4_MAIN_OFFBOARD)
+from companion.link.link_core import MAV_RESULT_ACCEPTED, command_name, result_name
+from companion.link.mavsdk_params import MavsdkParams
+from companion.link.mavsdk_plugins import FLIGHT_MODE_TO_PX4, PluginTelemetry
 from companion.link.transport import parse_url
-from companion.types import (AttitudeSample, DistanceSample, ImuSample, LocalPositionSample,
-                             RateThrustSetpoint, VehicleStatus)
+from companion.types import RateThrustSetpoint
+
+__all__ = ["FLIGHT_MODE_TO_PX4", "INBOX_MAX", "MavsdkLink"]
 
 log = logging.getLogger(__name__)
 
-MAV_RESULT_ACCEPTED = 0
 MAV_RESULT_TEMPORARILY_REJECTED = 1
 MAV_RESULT_DENIED = 2
 MAV_RESULT_UNSUPPORTED = 3
@@ -68,13 +67,6 @@ MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_COMPONENT_ARM_DISARM = 400
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
 
-# FlightMode (mavsdk.plugins.telemetry) name -> PX4 (main, sub)
-FLIGHT_MODE_TO_PX4: dict[str, tuple[int, int]] = {
-    "UNKNOWN": (0, 0), "MANUAL": (1, 0), "ALTCTL": (2, 0), "POSCTL": (3, 0), "READY": (4, 1),
-    "TAKEOFF": (4, 2), "HOLD": (4, 3), "MISSION": (4, 4), "RETURN_TO_LAUNCH": (4, 5), "LAND": (4, 6),
-    "FOLLOW_ME": (4, 8), "ACRO": (5, 0), "OFFBOARD": (6, 0), "STABILIZED": (7, 0), "RATTITUDE": (8, 0),
-}
-
 # msg id -> Telemetry.set_rate_<name>_async
 _RATE_SETTERS = {30: "attitude_euler", 31: "attitude_quaternion", 32: "position_velocity_ned",
                  105: "imu", 132: "distance_sensor", 245: "landed_state"}
@@ -82,10 +74,6 @@ _RATE_SETTERS = {30: "attitude_euler", 31: "attitude_quaternion", 32: "position_
 # messages _handle_direct converts (others are only decoded for message listeners)
 _DIRECT_NEEDED = frozenset({"HEARTBEAT", "STATUSTEXT", "ATTITUDE", "ATTITUDE_QUATERNION", "HIGHRES_IMU",
                             "LOCAL_POSITION_NED", "DISTANCE_SENSOR", "EXTENDED_SYS_STATE"})
-
-_STATUSTEXT_LEVELS = {0: logging.CRITICAL, 1: logging.CRITICAL, 2: logging.CRITICAL, 3: logging.ERROR,
-                      4: logging.WARNING, 5: logging.INFO, 6: logging.INFO, 7: logging.DEBUG}
-
 
 #: Bound of the MAVSDK-thread -> event-loop hand-over queue (received messages / plugin updates).
 #: About 4 s of the default streams (~500 messages/s); when the loop falls that far behind the
@@ -117,7 +105,7 @@ def _install_mavsdk_log() -> None:
     log_subscribe(cb)
 
 
-class MavsdkLink:
+class MavsdkLink(MavsdkParams):
     """PX4 companion link on MAVSDK 4.
 
     Parameters
@@ -140,12 +128,17 @@ class MavsdkLink:
     inbox_max : int
         Bound of the queue from MAVSDK's threads to the event loop (:data:`INBOX_MAX`); when
         full the oldest entry is dropped and counted in ``stats["inbox_dropped"]``.
+    heartbeat_timeout_s : float
+        ``connected`` turns False this long after the last autopilot HEARTBEAT.
     """
+
+    _log = log
 
     def __init__(self, url: str, sysid: int = 1, compid: int = 191, *, clock: Clock | None = None,
                  stream_rates: Mapping[int, float] | None = None, telemetry: str = "direct",
                  component_type: Any = None, executor_workers: int | None = 32,
-                 route_mavsdk_log: bool = True, inbox_max: int = INBOX_MAX) -> None:
+                 route_mavsdk_log: bool = True, inbox_max: int = INBOX_MAX,
+                 heartbeat_timeout_s: float = 3.0) -> None:
         ep = parse_url(url)
         if int(inbox_max) < 1:
             raise ValueError(f"inbox_max must be >= 1, got {inbox_max}")
@@ -154,29 +147,18 @@ class MavsdkLink:
                             "(use the pymavlink backend for lockstep)")
         if telemetry not in ("direct", "plugins"):
             raise ValueError(f"telemetry must be 'direct' or 'plugins', got {telemetry!r}")
+        super().__init__(clock, stream_rates, heartbeat_timeout_s)
         self.url = url
         self.sysid, self.compid = sysid, compid
-        self.clock: Clock = clock if clock is not None else MonotonicClock()
-        self.stream_rates = dict(DEFAULT_STREAM_RATES if stream_rates is None else stream_rates)
         self.telemetry = telemetry
         self.component_type = component_type
         self.executor_workers = executor_workers
         self.route_mavsdk_log = route_mavsdk_log
-        self.target_system: int | None = None
-        self.target_component: int | None = None
-        self.stream_results: dict[int, int | None] = {}
-        self.statustexts: deque[tuple[int, int, str]] = deque(maxlen=64)
         self.counters: dict[str, int] = {"rx_frames": 0, "tx_frames": 0, "setpoints_sent": 0,
                                          "commands_sent": 0, "command_timeouts": 0,
                                          "command_rejections": 0, "listener_errors": 0,
                                          "bad_frames": 0}
-        self.last_heartbeat_ns: int | None = None
         self._rx_skipped = 0                  # written by the MAVSDK thread only
-        self._sample_listeners: list[SampleListener] = []
-        self._msg_listeners: list[MessageListener] = []
-        self._status: VehicleStatus | None = None
-        self._landed_state = 0
-        self._status_waiters: list[tuple[Callable[[VehicleStatus], bool], asyncio.Future]] = []
         self._pending: set[asyncio.Future] = set()
         self._acks: dict[int, tuple[int, int]] = {}       # command -> (MAV_RESULT, seq), MAVSDK thread
         self._ack_seq = 0
@@ -195,37 +177,12 @@ class MavsdkLink:
         self._direct: Any = None
         self._AttitudeRate: Any = None
         self._setpoint_set = False
-        self._started = False
-        self._closed = False
-        # plugins-mode state
-        self._last_euler: Any = None
-        self._last_t_boot_s = math.nan
-        self._armed: bool | None = None
-        self._flight_mode: str | None = None
+        self._plugins: PluginTelemetry | None = None
 
     # ------------------------------------------------------------------ lifecycle
-    async def __aenter__(self) -> "MavsdkLink":
-        await self.start()
-        return self
-
-    async def __aexit__(self, *exc: Any) -> None:
-        await self.close()
-
-    async def start(self, timeout_s: float = 10.0) -> None:
-        """Create MAVSDK, add the connection, wait for the first autopilot, subscribe, request streams.
-
-        Raises
-        ------
-        LinkError
-            MAVSDK refused the URL or the connection.
-        LinkTimeout
-            No autopilot within ``timeout_s`` (MAVSDK discovery needs its HEARTBEAT).
-        """
-        if self._closed:
-            raise LinkError("link is closed; create a new one")
-        if self._started:
-            return
-        self._started = True
+    async def _open(self, timeout_s: float) -> None:
+        """Create MAVSDK, add the connection, wait for the first autopilot (MAVSDK discovery needs
+        its HEARTBEAT), subscribe. LinkError if MAVSDK refuses the URL or the connection."""
         from mavsdk import ComponentType, Configuration, Mavsdk
         from mavsdk.plugins.action import Action
         from mavsdk.plugins.mavlink_direct import MavlinkDirect
@@ -240,55 +197,44 @@ class MavsdkLink:
             _EXECUTOR_SET.add(loop)
         if self.route_mavsdk_log:
             _install_mavsdk_log()
+        ctype = self.component_type if self.component_type is not None else ComponentType.COMPANION_COMPUTER
+        cfg = Configuration.create_with_component_type(ctype)
+        cfg.system_id = self.sysid
+        cfg.component_id = self.compid
+        self._sdk = Mavsdk(cfg)
         try:
-            ctype = self.component_type if self.component_type is not None else ComponentType.COMPANION_COMPUTER
-            cfg = Configuration.create_with_component_type(ctype)
-            cfg.system_id = self.sysid
-            cfg.component_id = self.compid
-            self._sdk = Mavsdk(cfg)
-            try:
-                await loop.run_in_executor(None, self._sdk.add_any_connection_with_handle, self.url)
-            except ConnectionError as exc:
-                raise LinkError(f"{self.url}: MAVSDK cannot open the connection: {exc}") from exc
-            fut = loop.create_future()
-            handle = self._sdk.first_autopilot_async(timeout_s, lambda s: self._threadsafe(fut, s))
-            try:
-                system = await self._guard(fut, timeout_s + 1.0, "autopilot discovery")
-            finally:
-                self._sdk.cancel_first_autopilot(handle)
-            if system is None:
-                raise LinkTimeout(f"no autopilot HEARTBEAT on {self.url} within {timeout_s} s (MAVSDK)")
-            self._system = system
-            self.target_system, self.target_component = system.get_system_id(), 1
-            self._AttitudeRate = AttitudeRate
-            self._direct = MavlinkDirect(system)
-            self._direct.subscribe_message("", self._on_direct_message)   # MAVSDK thread
-            self._tel = Telemetry(system)
-            self._action = Action(system)     # note: asks for EXTENDED_SYS_STATE at 1 Hz
-            self._offboard = Offboard(system)
-            self._param = Param(system)
-            if self.telemetry == "plugins":
-                self._subscribe_plugins()
-            log.info("MAVSDK: autopilot %d found on %s", self.target_system, self.url)
-            if self.stream_rates:
-                await self.request_streams(self.stream_rates)
-        except BaseException:
-            await self.close()
-            raise
+            await loop.run_in_executor(None, self._sdk.add_any_connection_with_handle, self.url)
+        except ConnectionError as exc:
+            raise LinkError(f"{self.url}: MAVSDK cannot open the connection: {exc}") from exc
+        fut = loop.create_future()
+        handle = self._sdk.first_autopilot_async(timeout_s, lambda s: self._threadsafe(fut, s))
+        try:
+            system = await self._guard(fut, timeout_s + 1.0, "autopilot discovery")
+        finally:
+            self._sdk.cancel_first_autopilot(handle)
+        if system is None:
+            raise LinkTimeout(f"no autopilot HEARTBEAT on {self.url} within {timeout_s} s (MAVSDK)")
+        self._system = system
+        self.target_system, self.target_component = system.get_system_id(), 1
+        self._AttitudeRate = AttitudeRate
+        self._direct = MavlinkDirect(system)
+        self._direct.subscribe_message("", self._on_direct_message)   # MAVSDK thread
+        self._tel = Telemetry(system)
+        self._action = Action(system)     # note: asks for EXTENDED_SYS_STATE at 1 Hz
+        self._offboard = Offboard(system)
+        self._param = Param(system)
+        if self.telemetry == "plugins":
+            self._plugins = PluginTelemetry(self._emit, self._set_status)
+            self._plugins.subscribe(self._tel, self._post, self.clock.now_ns)
+        log.info("MAVSDK: autopilot %d found on %s", self.target_system, self.url)
 
-    async def close(self) -> None:
-        """Destroy MAVSDK (stops its setpoint repeats; PX4's offboard-loss failsafe then applies). Idempotent."""
-        if self._closed:
-            return
-        self._closed = True
-        err = LinkError("link closed")
+    async def _shutdown(self, err: LinkError) -> None:
+        """Fail pending calls and waits with ``err``, destroy MAVSDK (stops its setpoint repeats;
+        PX4's offboard-loss failsafe then applies)."""
         for fut in list(self._pending):
             if not fut.done():
                 fut.set_exception(err)
-        for _, fut in self._status_waiters:
-            if not fut.done():
-                fut.set_exception(err)
-        self._status_waiters.clear()
+        self._fail_waiters(err)
         sdk, self._sdk = self._sdk, None
         if sdk is not None:
             loop = asyncio.get_running_loop()
@@ -346,40 +292,15 @@ class MavsdkLink:
         """Await a bridged future, failing with LinkTimeout after ``timeout_s`` on the injected clock."""
         self._pending.add(fut)
         try:
-            if not fut.done():
-                sleeper = asyncio.ensure_future(self.clock.sleep_until(
-                    self.clock.now_ns() + int(timeout_s * 1e9)))
-                try:
-                    await asyncio.wait((fut, sleeper), return_when=asyncio.FIRST_COMPLETED)
-                finally:
-                    sleeper.cancel()
-            if not fut.done():
+            if not await self._wait(fut, self._deadline(timeout_s)):
                 raise LinkTimeout(f"{what}: MAVSDK gave no answer within {timeout_s} s")
             return fut.result()
         finally:
             self._pending.discard(fut)
 
-    def _require(self) -> None:
-        if self._closed:
-            raise LinkError("link closed")
-        if self._system is None:
-            raise LinkError("autopilot not discovered yet (await start() first)")
-
-    # ------------------------------------------------------------------ listeners / state
-    def add_sample_listener(self, fn: SampleListener) -> None:
-        self._sample_listeners.append(fn)
-
-    def add_message_listener(self, fn: MessageListener) -> None:
-        self._msg_listeners.append(fn)
-
-    @property
-    def status(self) -> VehicleStatus | None:
-        return self._status
-
-    @property
-    def connected(self) -> bool:
-        return (self.last_heartbeat_ns is not None and
-                self.clock.now_ns() - self.last_heartbeat_ns < 3e9)
+    # ------------------------------------------------------------------ state
+    def _count_listener_error(self) -> None:
+        self.counters["listener_errors"] += 1
 
     @property
     def stats(self) -> dict[str, int]:
@@ -388,45 +309,6 @@ class MavsdkLink:
         out["inbox_dropped"] = self._inbox_dropped
         out["inbox_depth"] = len(self._inbox)
         return out
-
-    def _emit(self, sample: Sample, t_ns: int) -> None:
-        for fn in self._sample_listeners:
-            try:
-                fn(sample, t_ns)
-            except Exception:
-                self.counters["listener_errors"] += 1
-                log.exception("sample listener raised")
-
-    def _notify_out(self, name: str, fields: dict[str, Any]) -> None:
-        if not self._msg_listeners:
-            return
-        t_ns = self.clock.now_ns()
-        for fn in self._msg_listeners:
-            try:
-                fn("out", name, fields, b"", t_ns)
-            except Exception:
-                self.counters["listener_errors"] += 1
-                log.exception("message listener raised")
-
-    def _set_status(self, s: VehicleStatus) -> None:
-        self._status = s
-        self._emit(s, s.t_rx_ns)
-        for pred, fut in list(self._status_waiters):
-            if not fut.done() and pred(s):
-                fut.set_result(s)
-
-    async def wait_for_status(self, pred: Callable[[VehicleStatus], bool], timeout_s: float = 5.0) -> VehicleStatus:
-        """First status (current one included) satisfying ``pred``; LinkTimeout otherwise."""
-        if self._status is not None and pred(self._status):
-            return self._status
-        assert self._loop is not None
-        fut = self._loop.create_future()
-        entry = (pred, fut)
-        self._status_waiters.append(entry)
-        try:
-            return await self._guard(fut, timeout_s, "vehicle status condition")
-        finally:
-            self._status_waiters.remove(entry)
 
     # ------------------------------------------------------------------ receiving: direct
     def _on_direct_message(self, m: Any, _ud: Any) -> None:
@@ -455,13 +337,7 @@ class MavsdkLink:
         fields.pop("message_id", None)
         fields.pop("message_name", None)
         if self._msg_listeners:
-            rec = {"mavpackettype": name, **fields}
-            for fn in self._msg_listeners:
-                try:
-                    fn("in", name, rec, b"", t_ns)
-                except Exception:
-                    self.counters["listener_errors"] += 1
-                    log.exception("message listener raised")
+            self._notify("in", name, {"mavpackettype": name, **fields}, b"", t_ns)
         if src_sys != self.target_system or src_comp != self.target_component:
             return
         try:
@@ -469,98 +345,16 @@ class MavsdkLink:
             if name == "HEARTBEAT":
                 self.last_heartbeat_ns = t_ns
                 if self.telemetry == "direct":
-                    self._set_status(VehicleStatus(t_ns, bool(m.base_mode & convert.MAV_MODE_FLAG_SAFETY_ARMED),
-                                                   m.custom_mode, m.system_status, self._landed_state))
+                    self._status_from_heartbeat(m, t_ns)
             elif name == "STATUSTEXT":
-                text = str(m.text).rstrip("\x00")
-                self.statustexts.append((t_ns, m.severity, text))
-                log.log(_STATUSTEXT_LEVELS.get(m.severity, logging.INFO), "autopilot: %s", text)
-            elif self.telemetry != "direct":
-                return
-            elif name == "ATTITUDE":
-                self._emit(convert.attitude_from_attitude(m), t_ns)
-            elif name == "ATTITUDE_QUATERNION":
-                self._emit(convert.attitude_from_quaternion(m), t_ns)
-            elif name == "HIGHRES_IMU":
-                self._emit(convert.imu_from_highres(m), t_ns)
-            elif name == "LOCAL_POSITION_NED":
-                self._emit(convert.local_position_from(m), t_ns)
-            elif name == "DISTANCE_SENSOR":
-                s = convert.distance_from(m)
-                if s is not None:
-                    self._emit(s, t_ns)
-            elif name == "EXTENDED_SYS_STATE":
-                self._landed_state = m.landed_state
-                s0 = self._status
-                if s0 is not None:
-                    self._set_status(VehicleStatus(t_ns, s0.armed, s0.custom_mode, s0.system_status,
-                                                   m.landed_state))
+                self._statustext(t_ns, m.severity, str(m.text).rstrip("\x00"))
+            elif self.telemetry == "direct":
+                handler = self._telemetry_handlers.get(name)
+                if handler is not None:
+                    handler(m, t_ns)
         except AttributeError as exc:
             self.counters["bad_frames"] += 1
             log.debug("MAVSDK JSON for %s lacks a field: %s", name, exc)
-
-    # ------------------------------------------------------------------ receiving: plugins
-    def _subscribe_plugins(self) -> None:
-        tel = self._tel
-        now = self.clock.now_ns
-        tel.subscribe_attitude_euler(lambda e, ud: self._post((self._p_euler, e, now())))
-        tel.subscribe_attitude_angular_velocity_body(lambda a, ud: self._post((self._p_rates, a, now())))
-        tel.subscribe_position_velocity_ned(lambda p, ud: self._post((self._p_posvel, p, now())))
-        tel.subscribe_imu(lambda i, ud: self._post((self._p_imu, i, now())))
-        tel.subscribe_distance_sensor(lambda d, ud: self._post((self._p_distance, d, now())))
-        tel.subscribe_armed(lambda a, ud: self._post((self._p_armed, a, now())))
-        tel.subscribe_flight_mode(lambda f, ud: self._post((self._p_mode, f, now())))
-        tel.subscribe_landed_state(lambda s, ud: self._post((self._p_landed, s, now())))
-
-    def _p_euler(self, e: Any, t_ns: int) -> None:
-        self._last_euler = e
-        if e.timestamp_us:
-            self._last_t_boot_s = e.timestamp_us / 1e6
-
-    def _p_rates(self, a: Any, t_ns: int) -> None:
-        e = self._last_euler   # MAVSDK delivers euler before the rates of the same ATTITUDE
-        if e is None:
-            return
-        self._emit(AttitudeSample(e.timestamp_us / 1e6, math.radians(e.roll_deg), math.radians(e.pitch_deg),
-                                  math.radians(e.yaw_deg), a.roll_rad_s, a.pitch_rad_s, a.yaw_rad_s), t_ns)
-
-    def _p_posvel(self, p: Any, t_ns: int) -> None:
-        self._emit(LocalPositionSample(self._last_t_boot_s,
-                                       (p.position.north_m, p.position.east_m, p.position.down_m),
-                                       (p.velocity.north_m_s, p.velocity.east_m_s, p.velocity.down_m_s)), t_ns)
-
-    def _p_imu(self, i: Any, t_ns: int) -> None:
-        if i.timestamp_us:
-            self._last_t_boot_s = i.timestamp_us / 1e6
-        a, g = i.acceleration_frd, i.angular_velocity_frd
-        self._emit(ImuSample(i.timestamp_us / 1e6, (a.forward_m_s2, a.right_m_s2, a.down_m_s2),
-                             (g.forward_rad_s, g.right_rad_s, g.down_rad_s)), t_ns)
-
-    def _p_distance(self, d: Any, t_ns: int) -> None:
-        pitch = d.orientation.pitch_deg            # MAVSDK reports PITCH_270 as pitch_deg = 270
-        if math.isfinite(pitch) and abs((pitch + 180.0) % 360.0 - 180.0 + 90.0) > 1.0:
-            return                                 # keep downward-facing sensors only
-        lo, hi, cur = d.minimum_distance_m, d.maximum_distance_m, d.current_distance_m
-        self._emit(DistanceSample(self._last_t_boot_s, cur if lo <= cur <= hi else math.nan, lo, hi), t_ns)
-
-    def _p_status(self, t_ns: int) -> None:
-        if self._armed is None or self._flight_mode is None:
-            return                  # both come from HEARTBEAT; wait until MAVSDK reported each once
-        main, sub = FLIGHT_MODE_TO_PX4.get(self._flight_mode, (0, 0))
-        self._set_status(VehicleStatus(t_ns, self._armed, convert.px4_custom_mode(main, sub), 0,
-                                       self._landed_state))
-
-    def _p_armed(self, armed: bool, t_ns: int) -> None:
-        self._armed = bool(armed)
-        self._p_status(t_ns)
-
-    def _p_mode(self, mode: Any, t_ns: int) -> None:
-        self._flight_mode = getattr(mode, "name", str(mode))
-        self._p_status(t_ns)
-
-    def _p_landed(self, state: Any, t_ns: int) -> None:
-        self._landed_state = int(state)
-        self._p_status(t_ns)
 
     # ------------------------------------------------------------------ sending
     def send_rates(self, sp: RateThrustSetpoint, t_boot_ms: int) -> None:
@@ -576,9 +370,7 @@ class MavsdkLink:
         LinkError
             Not started, closed, or MAVSDK refused the setpoint.
         """
-        r, p, y, th = sp.roll_rate_rad_s, sp.pitch_rate_rad_s, sp.yaw_rate_rad_s, sp.thrust_norm
-        if not (math.isfinite(r) and math.isfinite(p) and math.isfinite(y) and math.isfinite(th)):
-            raise ValueError(f"refusing to send a non-finite setpoint: {sp}")
+        r, p, y, th = self._check_setpoint(sp)
         off = self._offboard
         if off is None:
             raise LinkError("send_rates() before start() or after close()")
@@ -590,11 +382,8 @@ class MavsdkLink:
         self.counters["setpoints_sent"] += 1
         self.counters["tx_frames"] += 1
         if self._msg_listeners:
-            self._notify_out("SET_ATTITUDE_TARGET", {
-                "mavpackettype": "SET_ATTITUDE_TARGET", "time_boot_ms": int(t_boot_ms) & 0xFFFFFFFF,
-                "target_system": self.target_system, "target_component": self.target_component,
-                "type_mask": 128, "q": [0.0, 0.0, 0.0, 0.0], "body_roll_rate": r, "body_pitch_rate": p,
-                "body_yaw_rate": y, "thrust": th})
+            self._notify_out("SET_ATTITUDE_TARGET", self._setpoint_fields(
+                int(t_boot_ms) & 0xFFFFFFFF, [0.0, 0.0, 0.0, 0.0], r, p, y, th))
 
     def _result_of(self, command: int, since_seq: int, default: int) -> int:
         res = self._acks.get(command)
@@ -603,7 +392,7 @@ class MavsdkLink:
     async def _plugin_call(self, start: Callable[[Callable], None], command: int, what: str,
                            timeout_s: float) -> None:
         """Run a ``*_async(callback)`` plugin call; map Action/Offboard results to our errors."""
-        self._require()
+        self._require_target()
         assert self._loop is not None
         fut = self._loop.create_future()
         seq0 = self._ack_seq
@@ -648,7 +437,7 @@ class MavsdkLink:
         ``offboard.stop()`` if MAVSDK is streaming setpoints, else ``action.hold()``; AUTO.LAND ->
         ``action.land()`` (NAV_LAND); AUTO.TAKEOFF -> ``action.takeoff()``; anything else ->
         DO_SET_MODE through MavlinkDirect."""
-        self._require()
+        self._require_target()
         off, a = self._offboard, self._action
         if main_mode == PX4_MAIN_OFFBOARD:
             await self._plugin_call(off.start_async, MAV_CMD_DO_SET_MODE, "offboard.start()", 5.0)
@@ -666,18 +455,6 @@ class MavsdkLink:
             await self.command_long(MAV_CMD_DO_SET_MODE, convert.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                                     main_mode, sub_mode)
 
-    async def hold(self) -> None:
-        await self.set_px4_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER)
-
-    async def land(self) -> None:
-        await self.set_px4_mode(PX4_MAIN_AUTO, PX4_AUTO_LAND)
-
-    async def takeoff(self) -> None:
-        await self.set_px4_mode(PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF)
-
-    async def start_offboard(self) -> None:
-        await self.set_px4_mode(PX4_MAIN_OFFBOARD)
-
     async def command_long(self, command: int, *params: float, timeout_s: float = 1.5,
                            retries: int = 3) -> int:
         """COMMAND_LONG through ``MavlinkDirect.send_command_async`` (MAVSDK retransmits and
@@ -685,7 +462,7 @@ class MavsdkLink:
         ``timeout_s * (retries + 1)`` bounds the whole call on the injected clock."""
         from mavsdk.plugins.mavlink_direct import MavlinkMessage
 
-        self._require()
+        self._require_target()
         if len(params) > 7:
             raise ValueError(f"COMMAND_LONG takes at most 7 params, got {len(params)}")
         p = [float(v) for v in params] + [0.0] * (7 - len(params))
@@ -716,7 +493,7 @@ class MavsdkLink:
     async def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
         """``Telemetry.set_rate_*`` for the streams it covers (30, 31, 32, 105, 132, 245), else
         SET_MESSAGE_INTERVAL (511) through :meth:`command_long`; rate_hz <= 0 disables."""
-        self._require()
+        self._require_target()
         setter = _RATE_SETTERS.get(msg_id)
         if setter is None or rate_hz <= 0:
             interval_us = 1e6 / rate_hz if rate_hz > 0 else -1.0
@@ -734,76 +511,3 @@ class MavsdkLink:
         raise CommandRejected(MAV_CMD_SET_MESSAGE_INTERVAL,
                               self._result_of(MAV_CMD_SET_MESSAGE_INTERVAL, seq0, MAV_RESULT_DENIED),
                               f"telemetry.set_rate_{setter}({rate_hz}): {result.name}")
-
-    async def request_streams(self, rates: Mapping[int, float]) -> dict[int, int | None]:
-        """Like :meth:`PymavlinkLink.request_streams`: msg_id -> MAV_RESULT (None = no answer); never raises."""
-        out: dict[int, int | None] = {}
-        for msg_id, hz in rates.items():
-            try:
-                await self.set_message_interval(msg_id, hz)
-                out[msg_id] = MAV_RESULT_ACCEPTED
-            except CommandRejected as exc:
-                out[msg_id] = exc.result
-                log.warning("stream %d at %g Hz refused: %s", msg_id, hz, exc)
-            except LinkTimeout:
-                out[msg_id] = None
-                log.warning("stream %d at %g Hz: no answer", msg_id, hz)
-        self.stream_results.update(out)
-        return out
-
-    # ------------------------------------------------------------------ parameters
-    async def _param_call(self, fn: Callable[..., Any], *args: Any, what: str) -> Any:
-        from mavsdk.plugins.param import ParamError
-
-        self._require()
-        assert self._loop is not None
-        try:
-            return await self._loop.run_in_executor(None, fn, *args)
-        except ParamError as exc:
-            if exc.result.name == "TIMEOUT":
-                raise LinkTimeout(f"{what}: timeout (MAVSDK)") from exc
-            raise LinkError(f"{what}: {exc.result.name} (MAVSDK)") from exc
-
-    async def param_read(self, name: str, timeout_s: float = 1.0) -> tuple[float | int, int]:
-        """``get_param_int``, falling back to ``get_param_float`` on WRONG_TYPE -> (value, 6 or 9).
-
-        MAVSDK applies its own timeout/retries; ``timeout_s`` is not used.
-        """
-        from mavsdk.plugins.param import ParamError
-
-        self._require()
-        assert self._loop is not None
-        try:
-            v = await self._loop.run_in_executor(None, self._param.get_param_int, name)
-            return int(v), 6
-        except ParamError as exc:
-            if exc.result.name != "WRONG_TYPE":
-                if exc.result.name == "TIMEOUT":
-                    raise LinkTimeout(f"param_read({name}): timeout (MAVSDK)") from exc
-                raise LinkError(f"param_read({name}): {exc.result.name} (MAVSDK)") from exc
-        v = await self._param_call(self._param.get_param_float, name, what=f"param_read({name})")
-        return float(v), 9
-
-    async def param_set(self, name: str, value: float | int, param_type: int,
-                        timeout_s: float = 1.0) -> float | int:
-        """``set_param_int`` (MAV_PARAM_TYPE_INT32 = 6) or ``set_param_float`` (REAL32 = 9); MAVSDK
-        waits for the echoed PARAM_VALUE. Returns the value read back."""
-        if param_type == 6:
-            if isinstance(value, float) and value != int(value):
-                raise ValueError(f"INT32 parameter {name} needs an integer value, got {value!r}")
-            await self._param_call(self._param.set_param_int, name, int(value), what=f"param_set({name})")
-        elif param_type == 9:
-            await self._param_call(self._param.set_param_float, name, float(value), what=f"param_set({name})")
-        else:
-            raise ValueError(f"MAVSDK backend supports MAV_PARAM_TYPE 6 (INT32) and 9 (REAL32), got {param_type}")
-        self._notify_out("PARAM_SET", {"mavpackettype": "PARAM_SET", "param_id": name,
-                                       "param_value": value, "param_type": param_type})
-        echo, _ = await self.param_read(name)
-        return echo
-
-    async def param_fetch_all(self, timeout_s: float = 30.0) -> dict[str, tuple[float | int, int]]:
-        """``Param.get_all_params`` -> name -> (value, MAV_PARAM_TYPE)."""
-        ap = await self._param_call(self._param.get_all_params, what="get_all_params")
-        out: dict[str, tuple[float | int, int]] = {p.name: (int(p.value), 6) for p in ap.int_params}
-        out.update({p.name: (float(p.value), 9) for p in ap.float_params})
-        return out

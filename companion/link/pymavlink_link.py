@@ -14,24 +14,23 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import math
-import struct
-from collections import deque
 from dataclasses import dataclass
 from types import ModuleType
 from typing import Any, Callable, Mapping
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.clock import Clock, MonotonicClock
+from companion.clock import Clock
 from companion.errors import CommandRejected, LinkError, LinkTimeout
 from companion.link import convert
-from companion.link.base import (PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_AUTO_TAKEOFF, PX4_MAIN_AUTO,
-                                 PX4_MAIN_OFFBOARD, MessageListener, Sample, SampleListener)
-from companion.link.codec import (MavlinkCodec, encode_param_set, param_bytes_to_value,
-                                  param_id_str, param_value_raw, param_value_to_bytes)
+from companion.link.codec import MavlinkCodec, param_id_str
+from companion.link.link_core import (DEFAULT_STREAM_RATES, MAV_RESULT_ACCEPTED, command_name,
+                                      result_name)
+from companion.link.pymavlink_params import PymavlinkParams
 from companion.link.transport import Transport, UdpTransport, make_transport
-from companion.types import RateThrustSetpoint, VehicleStatus
+from companion.types import RateThrustSetpoint
+
+__all__ = ["DEFAULT_STREAM_RATES", "LinkCounters", "PymavlinkLink", "command_name", "result_name"]
 
 log = logging.getLogger(__name__)
 
@@ -39,34 +38,9 @@ M = mavlink
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_AUTOPILOT_INVALID = 8
 MAV_STATE_ACTIVE = 4
-MAV_RESULT_ACCEPTED = 0
 MAV_RESULT_IN_PROGRESS = 5
 ARM_FORCE_MAGIC = 21196
 ATTITUDE_IGNORE = 128
-
-#: Streams requested by ``start()`` when ``stream_rates`` is not given: msg id -> Hz (0 = off).
-#: ATTITUDE_QUATERNION is switched off because it would duplicate every AttitudeSample.
-DEFAULT_STREAM_RATES: dict[int, float] = {
-    M.MAVLINK_MSG_ID_ATTITUDE: 250.0,
-    M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 0.0,
-    M.MAVLINK_MSG_ID_HIGHRES_IMU: 100.0,
-    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 50.0,
-    M.MAVLINK_MSG_ID_DISTANCE_SENSOR: 50.0,
-    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
-}
-
-_STATUSTEXT_LEVELS = {0: logging.CRITICAL, 1: logging.CRITICAL, 2: logging.CRITICAL, 3: logging.ERROR,
-                      4: logging.WARNING, 5: logging.INFO, 6: logging.INFO, 7: logging.DEBUG}
-
-
-def command_name(command: int) -> str:
-    e = M.enums["MAV_CMD"].get(command)
-    return f"{e.name} ({command})" if e is not None else f"command {command}"
-
-
-def result_name(result: int) -> str:
-    e = M.enums["MAV_RESULT"].get(result)
-    return f"{e.name} ({result})" if e is not None else f"MAV_RESULT {result}"
 
 
 @dataclass(slots=True)
@@ -86,15 +60,7 @@ class LinkCounters:
     listener_errors: int = 0
 
 
-class _Waiter:
-    __slots__ = ("pred", "fut")
-
-    def __init__(self, pred: Callable[[Any], bool], fut: asyncio.Future) -> None:
-        self.pred = pred
-        self.fut = fut
-
-
-class PymavlinkLink:
+class PymavlinkLink(PymavlinkParams):
     """PX4 companion link built on pymavlink's codec and asyncio transports.
 
     Parameters
@@ -130,6 +96,8 @@ class PymavlinkLink:
         first datagram as usual and replaced by the first validly signed sender.
     """
 
+    _log = log
+
     def __init__(self, url_or_transport: str | Transport, sysid: int = 1, compid: int = 191, *,
                  clock: Clock | None = None, stream_rates: Mapping[int, float] | None = None,
                  heartbeat_period_s: float = 1.0, autopilot_compid: int = 1,
@@ -140,111 +108,54 @@ class PymavlinkLink:
         else:
             self.transport = make_transport(url_or_transport)
         self.codec = MavlinkCodec(sysid, compid, dialect=dialect, signing=signing)
-        self.clock: Clock = clock if clock is not None else MonotonicClock()
-        self.stream_rates = dict(DEFAULT_STREAM_RATES if stream_rates is None else stream_rates)
+        super().__init__(clock, stream_rates, heartbeat_timeout_s)
         self.heartbeat_period_s = heartbeat_period_s
         self.autopilot_compid = autopilot_compid
         self.in_progress_timeout_s = in_progress_timeout_s
-        self.heartbeat_timeout_s = heartbeat_timeout_s
         self.counters = LinkCounters()
         self.lock_peer = bool(lock_peer)
         self._lock_pending = False       # udpin + signing: waiting for the first validly signed datagram
         self._lock_seen = False          # this datagram held a validly signed frame of another component
-        self.target_system: int | None = None
-        self.target_component: int | None = None
         self.autopilot_type: int | None = None
         self.vehicle_type: int | None = None
-        self.last_heartbeat_ns: int | None = None
-        self.stream_results: dict[int, int | None] = {}
-        self.statustexts: deque[tuple[int, int, str]] = deque(maxlen=64)  # (t_ns, severity, text)
-        self._status: VehicleStatus | None = None
-        self._landed_state = 0
-        self._sample_listeners: list[SampleListener] = []
-        self._msg_listeners: list[MessageListener] = []
-        self._waiters: dict[str, list[_Waiter]] = {}
         self._cmd_locks: dict[int, asyncio.Lock] = {}
         self._param_locks: dict[str, asyncio.Lock] = {}
         self._tasks: set[asyncio.Task] = set()
         self._discovered: asyncio.Future[None] | None = None
-        self._started = False
-        self._closed = False
         self._handlers: dict[str, Callable[[Any, int], None]] = {
-            "HEARTBEAT": self._on_heartbeat,
-            "EXTENDED_SYS_STATE": self._on_extended_sys_state,
-            "ATTITUDE": self._on_attitude,
-            "ATTITUDE_QUATERNION": self._on_attitude_quaternion,
-            "HIGHRES_IMU": self._on_highres_imu,
-            "LOCAL_POSITION_NED": self._on_local_position,
-            "DISTANCE_SENSOR": self._on_distance,
-            "STATUSTEXT": self._on_statustext,
-        }
+            "HEARTBEAT": self._on_heartbeat, **self._telemetry_handlers, "STATUSTEXT": self._on_statustext}
 
     # ------------------------------------------------------------------ lifecycle
-    async def __aenter__(self) -> "PymavlinkLink":
-        await self.start()
-        return self
+    async def _open(self, timeout_s: float) -> None:
+        """Open the transport, start our heartbeat, wait for the autopilot's HEARTBEAT
+        (``timeout_s`` on the injected clock)."""
+        self._discovered = asyncio.get_running_loop().create_future()
+        self._setup_peer_lock()
+        self.transport.set_receiver(self._on_bytes)
+        await self.transport.open()
+        self._spawn(self._heartbeat_loop(), "heartbeat")
+        if not await self._wait(self._discovered, self._deadline(timeout_s)):
+            hint = ""
+            if self.codec.stats.rejected_signature:
+                sg = self.codec.signing
+                why = sg.last_reject[0].value if sg is not None and sg.last_reject else "?"
+                hint = (f"; {self.codec.stats.rejected_signature} frames dropped by MAVLink signing "
+                        f"(last: {why}): does the autopilot use the same key and sign its output?")
+            raise LinkTimeout(f"no autopilot HEARTBEAT on {self.transport.endpoint.url} within "
+                              f"{timeout_s} s (frames received: {self.counters.rx_frames}{hint})")
+        self._discovered.result()
+        log.info("autopilot %d/%d found (autopilot type %s, vehicle type %s)", self.target_system,
+                 self.target_component, self.autopilot_type, self.vehicle_type)
 
-    async def __aexit__(self, *exc: Any) -> None:
-        await self.close()
-
-    async def start(self, timeout_s: float = 10.0) -> None:
-        """Open the transport, start our heartbeat, wait for the autopilot, request streams.
-
-        Raises
-        ------
-        LinkError
-            The transport cannot be opened, or the link was closed.
-        LinkTimeout
-            No autopilot HEARTBEAT within ``timeout_s`` (on the injected clock).
-        """
-        if self._closed:
-            raise LinkError("link is closed; create a new one")
-        if self._started:
-            return
-        self._started = True
-        loop = asyncio.get_running_loop()
-        self._discovered = loop.create_future()
-        try:
-            self._setup_peer_lock()
-            self.transport.set_receiver(self._on_bytes)
-            await self.transport.open()
-            self._spawn(self._heartbeat_loop(), "heartbeat")
-            if not await self._wait(self._discovered, self._deadline(timeout_s)):
-                hint = ""
-                if self.codec.stats.rejected_signature:
-                    sg = self.codec.signing
-                    why = sg.last_reject[0].value if sg is not None and sg.last_reject else "?"
-                    hint = (f"; {self.codec.stats.rejected_signature} frames dropped by MAVLink signing "
-                            f"(last: {why}): does the autopilot use the same key and sign its output?")
-                raise LinkTimeout(f"no autopilot HEARTBEAT on {self.transport.endpoint.url} within "
-                                  f"{timeout_s} s (frames received: {self.counters.rx_frames}{hint})")
-            self._discovered.result()
-            log.info("autopilot %d/%d found (autopilot type %s, vehicle type %s)", self.target_system,
-                     self.target_component, self.autopilot_type, self.vehicle_type)
-            if self.stream_rates:
-                await self.request_streams(self.stream_rates)
-        except BaseException:
-            await self.close()
-            raise
-
-    async def close(self) -> None:
-        """Cancel our tasks, fail pending waits with LinkError, close the transport. Idempotent."""
-        if self._closed:
-            return
-        self._closed = True
+    async def _shutdown(self, err: LinkError) -> None:
+        """Cancel our tasks, fail pending waits with ``err``, close the transport."""
         tasks = list(self._tasks)
         for t in tasks:
             t.cancel()
         if tasks:
             await asyncio.gather(*tasks, return_exceptions=True)
         self._tasks.clear()
-        err = LinkError("link closed")
-        for ws in self._waiters.values():
-            for w in ws:
-                if not w.fut.done():
-                    w.fut.set_exception(err)
-                    w.fut.exception()      # retrieved: no "never retrieved" log if nobody waits
-        self._waiters.clear()
+        self._fail_waiters(err)
         if self._discovered is not None and not self._discovered.done():
             self._discovered.set_exception(err)
             self._discovered.exception()
@@ -293,23 +204,7 @@ class PymavlinkLink:
         if not task.cancelled() and task.exception() is not None:
             log.error("link task %s died", task.get_name(), exc_info=task.exception())
 
-    # ------------------------------------------------------------------ listeners / state
-    def add_sample_listener(self, fn: SampleListener) -> None:
-        self._sample_listeners.append(fn)
-
-    def add_message_listener(self, fn: MessageListener) -> None:
-        self._msg_listeners.append(fn)
-
-    @property
-    def status(self) -> VehicleStatus | None:
-        return self._status
-
-    @property
-    def connected(self) -> bool:
-        """An autopilot HEARTBEAT arrived within ``heartbeat_timeout_s`` (injected clock)."""
-        return (self.last_heartbeat_ns is not None and
-                self.clock.now_ns() - self.last_heartbeat_ns < self.heartbeat_timeout_s * 1e9)
-
+    # ------------------------------------------------------------------ state
     @property
     def stats(self) -> dict[str, int]:
         """All counters flattened: link, codec and transport."""
@@ -342,15 +237,6 @@ class PymavlinkLink:
         if self._msg_listeners:
             self._notify_out(name, fields(), frame)
 
-    def _notify_out(self, name: str, fields: dict[str, Any], frame: bytes) -> None:
-        t_ns = self.clock.now_ns()
-        for fn in self._msg_listeners:
-            try:
-                fn("out", name, fields, bytes(frame), t_ns)
-            except Exception:
-                self.counters.listener_errors += 1
-                log.exception("message listener raised")
-
     def send_rates(self, sp: RateThrustSetpoint, t_boot_ms: int) -> None:
         """Write SET_ATTITUDE_TARGET (type_mask 128: rates + thrust, q = [1,0,0,0]) now.
 
@@ -363,9 +249,7 @@ class PymavlinkLink:
         LinkError
             The autopilot has not been discovered yet.
         """
-        r, p, y, th = sp.roll_rate_rad_s, sp.pitch_rate_rad_s, sp.yaw_rate_rad_s, sp.thrust_norm
-        if not (math.isfinite(r) and math.isfinite(p) and math.isfinite(y) and math.isfinite(th)):
-            raise ValueError(f"refusing to send a non-finite setpoint: {sp}")
+        r, p, y, th = self._check_setpoint(sp)
         ts, tc = self.target_system, self.target_component
         if ts is None:
             raise LinkError("send_rates() before the autopilot was discovered (await start() first)")
@@ -376,10 +260,8 @@ class PymavlinkLink:
         self.counters.tx_frames += 1
         self.counters.setpoints_sent += 1
         if self._msg_listeners:
-            self._notify_out("SET_ATTITUDE_TARGET", {
-                "mavpackettype": "SET_ATTITUDE_TARGET", "time_boot_ms": t_ms, "target_system": ts,
-                "target_component": tc, "type_mask": ATTITUDE_IGNORE, "q": [1.0, 0.0, 0.0, 0.0],
-                "body_roll_rate": r, "body_pitch_rate": p, "body_yaw_rate": y, "thrust": th}, frame)
+            self._notify_out("SET_ATTITUDE_TARGET",
+                             self._setpoint_fields(t_ms, [1.0, 0.0, 0.0, 0.0], r, p, y, th), frame)
 
     def _send_heartbeat(self) -> None:
         self.send_message(self.codec.mav.heartbeat_encode(MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID,
@@ -397,32 +279,6 @@ class PymavlinkLink:
             await self.clock.sleep_until(t_next)
 
     # ------------------------------------------------------------------ waiting
-    def _deadline(self, timeout_s: float) -> int:
-        return self.clock.now_ns() + int(timeout_s * 1e9)
-
-    async def _wait(self, fut: asyncio.Future, deadline_ns: int) -> bool:
-        """Wait for ``fut`` or the clock reaching ``deadline_ns``; True if ``fut`` is done."""
-        if fut.done():
-            return True
-        sleeper = asyncio.ensure_future(self.clock.sleep_until(deadline_ns))
-        try:
-            await asyncio.wait((fut, sleeper), return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            sleeper.cancel()
-        return fut.done()
-
-    def _add_waiter(self, msg_type: str, pred: Callable[[Any], bool]) -> _Waiter:
-        if self._closed:
-            raise LinkError("link closed")
-        w = _Waiter(pred, asyncio.get_running_loop().create_future())
-        self._waiters.setdefault(msg_type, []).append(w)
-        return w
-
-    def _remove_waiter(self, msg_type: str, w: _Waiter) -> None:
-        ws = self._waiters.get(msg_type)
-        if ws and w in ws:
-            ws.remove(w)
-
     def _from_target(self, msg: Any) -> bool:
         return (msg.get_srcSystem() == self.target_system and
                 msg.get_srcComponent() == self.target_component)
@@ -437,25 +293,6 @@ class PymavlinkLink:
             return w.fut.result()
         finally:
             self._remove_waiter(msg_type, w)
-
-    async def wait_for_status(self, pred: Callable[[VehicleStatus], bool], timeout_s: float = 5.0) -> VehicleStatus:
-        """Return the first status (current one included) satisfying ``pred``; LinkTimeout otherwise."""
-        if self._status is not None and pred(self._status):
-            return self._status
-        w = self._add_waiter("_STATUS", pred)
-        try:
-            if not await self._wait(w.fut, self._deadline(timeout_s)):
-                raise LinkTimeout(f"vehicle status condition not met within {timeout_s} s (last: {self._status})")
-            return w.fut.result()
-        finally:
-            self._remove_waiter("_STATUS", w)
-
-    def _require_target(self) -> tuple[int, int]:
-        if self._closed:
-            raise LinkError("link closed")
-        if self.target_system is None or self.target_component is None:
-            raise LinkError("autopilot not discovered yet (await start() first)")
-        return self.target_system, self.target_component
 
     # ------------------------------------------------------------------ commands
     async def command_long(self, command: int, *params: float, timeout_s: float = 1.5,
@@ -542,171 +379,10 @@ class PymavlinkLink:
         await self.command_long(M.MAV_CMD_DO_SET_MODE, convert.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                                 main_mode, sub_mode)
 
-    async def start_offboard(self) -> None:
-        """Switch to OFFBOARD; setpoints must already be streaming (>= 2 Hz, better >= 1 s)."""
-        await self.set_px4_mode(PX4_MAIN_OFFBOARD)
-
-    async def hold(self) -> None:
-        await self.set_px4_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER)
-
-    async def land(self) -> None:
-        await self.set_px4_mode(PX4_MAIN_AUTO, PX4_AUTO_LAND)
-
-    async def takeoff(self) -> None:
-        await self.set_px4_mode(PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF)
-
     async def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
         """SET_MESSAGE_INTERVAL (511): p1 = msg id, p2 = 1e6 / rate_hz us; rate_hz <= 0 disables (-1)."""
         interval_us = 1e6 / rate_hz if rate_hz > 0 else -1.0
         await self.command_long(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval_us)
-
-    async def request_streams(self, rates: Mapping[int, float]) -> dict[int, int | None]:
-        """SET_MESSAGE_INTERVAL for each ``msg_id -> Hz``; never raises on refusal.
-
-        Returns ``msg_id -> MAV_RESULT`` (None = no ACK); also stored in ``stream_results``.
-        Failures are logged as warnings.
-        """
-        out: dict[int, int | None] = {}
-        for msg_id, hz in rates.items():
-            try:
-                await self.set_message_interval(msg_id, hz)
-                out[msg_id] = MAV_RESULT_ACCEPTED
-            except CommandRejected as exc:
-                out[msg_id] = exc.result
-                log.warning("stream %s at %g Hz refused: %s", _msg_name(msg_id), hz, exc)
-            except LinkTimeout:
-                out[msg_id] = None
-                log.warning("stream %s at %g Hz: no ACK", _msg_name(msg_id), hz)
-        self.stream_results.update(out)
-        return out
-
-    # ------------------------------------------------------------------ parameters
-    def _param_lock(self, name: str) -> asyncio.Lock:
-        return self._param_locks.setdefault(name, asyncio.Lock())
-
-    @staticmethod
-    def _check_param_name(name: str) -> bytes:
-        nb = name.encode("ascii")
-        if not 0 < len(nb) <= 16:
-            raise ValueError(f"parameter name must have 1..16 ASCII characters, got {name!r}")
-        return nb
-
-    async def param_read(self, name: str, timeout_s: float = 1.0, retries: int = 3) -> tuple[float | int, int]:
-        """PARAM_REQUEST_READ by name -> (value, MAV_PARAM_TYPE); integer types decoded byte-wise.
-
-        Raises LinkTimeout after ``retries + 1`` attempts of ``timeout_s`` each.
-        """
-        nb = self._check_param_name(name)
-        ts, tc = self._require_target()
-        async with self._param_lock(name):
-            w = self._add_waiter("PARAM_VALUE", lambda m: self._from_target(m) and param_id_str(m.param_id) == name)
-            try:
-                for attempt in range(retries + 1):
-                    if attempt:
-                        self.counters.param_retries += 1
-                    self.send_message(self.codec.mav.param_request_read_encode(ts, tc, nb, -1))
-                    if await self._wait(w.fut, self._deadline(timeout_s)):
-                        m = w.fut.result()
-                        return param_bytes_to_value(param_value_raw(m), m.param_type), m.param_type
-                raise LinkTimeout(f"parameter {name}: no PARAM_VALUE after {retries + 1} requests")
-            finally:
-                self._remove_waiter("PARAM_VALUE", w)
-
-    async def param_set(self, name: str, value: float | int, param_type: int, timeout_s: float = 1.0,
-                        retries: int = 3) -> float | int:
-        """PARAM_SET (byte-wise for integer types), verified by the echoed PARAM_VALUE.
-
-        Returns the echoed value. Raises LinkError if the echo keeps disagreeing with ``value``
-        (autopilot refused or clamped it) or has another type, LinkTimeout if nothing is echoed.
-        """
-        self._check_param_name(name)
-        want = param_value_to_bytes(value, param_type)   # ValueError for bad values, before sending
-        ts, tc = self._require_target()
-        async with self._param_lock(name):
-            mismatch: str | None = None
-            for attempt in range(retries + 1):
-                if attempt:
-                    self.counters.param_retries += 1
-                w = self._add_waiter("PARAM_VALUE", lambda m: self._from_target(m) and param_id_str(m.param_id) == name)
-                try:
-                    frame = encode_param_set(self.codec, ts, tc, name, value, param_type)
-                    self._write_frame("PARAM_SET", frame, lambda: {
-                        "mavpackettype": "PARAM_SET", "target_system": ts, "target_component": tc,
-                        "param_id": name, "param_value": struct.unpack("<f", want)[0], "param_type": param_type})
-                    if not await self._wait(w.fut, self._deadline(timeout_s)):
-                        continue
-                    m = w.fut.result()
-                finally:
-                    self._remove_waiter("PARAM_VALUE", w)
-                raw = param_value_raw(m)
-                echo = param_bytes_to_value(raw, m.param_type)
-                if m.param_type != param_type:
-                    raise LinkError(f"parameter {name}: set as MAV_PARAM_TYPE {param_type}, "
-                                    f"autopilot has type {m.param_type} (value {echo})")
-                if raw == want:
-                    return echo
-                mismatch = f"parameter {name}: set to {value}, autopilot reports {echo}"
-                log.warning("%s (attempt %d)", mismatch, attempt + 1)
-            if mismatch:
-                raise LinkError(mismatch)
-            raise LinkTimeout(f"parameter {name}: no PARAM_VALUE echo after {retries + 1} PARAM_SETs")
-
-    async def param_fetch_all(self, timeout_s: float = 30.0, gap_s: float = 0.5,
-                              rounds: int = 5) -> dict[str, tuple[float | int, int]]:
-        """PARAM_REQUEST_LIST; indices still missing after a ``gap_s`` pause are re-requested
-        one by one (PARAM_REQUEST_READ by index), up to ``rounds`` times.
-
-        Returns ``name -> (value, MAV_PARAM_TYPE)``. Raises LinkTimeout (naming how many are
-        missing) if the list is incomplete after ``timeout_s`` or ``rounds``.
-        """
-        ts, tc = self._require_target()
-        by_index: dict[int, tuple[str, float | int, int]] = {}
-        count: list[int | None] = [None]
-        loop = asyncio.get_running_loop()
-        progress: list[asyncio.Future] = [loop.create_future()]
-
-        def pred(m: Any) -> bool:     # used as a tap: records, never completes the waiter
-            if self._from_target(m) and m.param_index != 65535:
-                if count[0] is None:
-                    count[0] = m.param_count
-                if m.param_index not in by_index and m.param_index < m.param_count:
-                    by_index[m.param_index] = (param_id_str(m.param_id),
-                                               param_bytes_to_value(param_value_raw(m), m.param_type),
-                                               m.param_type)
-                    if not progress[0].done():
-                        progress[0].set_result(None)
-            return False
-
-        w = self._add_waiter("PARAM_VALUE", pred)
-        overall = self._deadline(timeout_s)
-        try:
-            self.send_message(self.codec.mav.param_request_list_encode(ts, tc))
-            done_rounds = 0
-            while count[0] is None or len(by_index) < count[0]:
-                if self.clock.now_ns() >= overall:
-                    break
-                progress[0] = loop.create_future()
-                if await self._wait(progress[0], min(overall, self._deadline(gap_s))):
-                    continue
-                if count[0] is None:          # nothing at all yet: ask for the list again
-                    if done_rounds >= rounds:
-                        break
-                    done_rounds += 1
-                    self.send_message(self.codec.mav.param_request_list_encode(ts, tc))
-                    continue
-                if done_rounds >= rounds:
-                    break
-                done_rounds += 1
-                missing = [i for i in range(count[0]) if i not in by_index]
-                self.counters.param_retries += len(missing)
-                for i in missing:
-                    self.send_message(self.codec.mav.param_request_read_encode(ts, tc, b"", i))
-            if count[0] is None or len(by_index) < count[0]:
-                got, n = len(by_index), count[0]
-                raise LinkTimeout(f"parameter list incomplete: {got} of {n if n is not None else '?'} received")
-            return {name: (value, ptype) for name, value, ptype in by_index.values()}
-        finally:
-            self._remove_waiter("PARAM_VALUE", w)
 
     # ------------------------------------------------------------------ receiving
     def _on_bytes(self, data: bytes) -> None:
@@ -741,37 +417,12 @@ class PymavlinkLink:
             return
         name = m.get_type()
         if self._msg_listeners:
-            fields = m.to_dict()
-            raw = bytes(m.get_msgbuf())
-            for fn in self._msg_listeners:
-                try:
-                    fn("in", name, fields, raw, t_ns)
-                except Exception:
-                    self.counters.listener_errors += 1
-                    log.exception("message listener raised")
+            self._notify("in", name, m.to_dict(), bytes(m.get_msgbuf()), t_ns)
         handler = self._handlers.get(name)
         if handler is not None and (name == "HEARTBEAT" or
                                     (src_sys == self.target_system and src_comp == self.target_component)):
             handler(m, t_ns)
-        ws = self._waiters.get(name)
-        if ws:
-            for w in list(ws):
-                if not w.fut.done():
-                    try:
-                        ok = w.pred(m)
-                    except Exception:
-                        log.exception("waiter predicate raised")
-                        ok = False
-                    if ok:
-                        w.fut.set_result(m)
-
-    def _emit(self, sample: Sample, t_ns: int) -> None:
-        for fn in self._sample_listeners:
-            try:
-                fn(sample, t_ns)
-            except Exception:
-                self.counters.listener_errors += 1
-                log.exception("sample listener raised")
+        self._resolve_waiters(name, m)
 
     def _on_heartbeat(self, m: Any, t_ns: int) -> None:
         src = (m.get_srcSystem(), m.get_srcComponent())
@@ -785,47 +436,8 @@ class PymavlinkLink:
         elif src != (self.target_system, self.target_component):
             return
         self.last_heartbeat_ns = t_ns
-        self._set_status(VehicleStatus(t_ns, bool(m.base_mode & convert.MAV_MODE_FLAG_SAFETY_ARMED),
-                                       m.custom_mode, m.system_status, self._landed_state))
-
-    def _on_extended_sys_state(self, m: Any, t_ns: int) -> None:
-        self._landed_state = m.landed_state
-        s = self._status
-        if s is not None:
-            self._set_status(VehicleStatus(t_ns, s.armed, s.custom_mode, s.system_status, m.landed_state))
-
-    def _set_status(self, s: VehicleStatus) -> None:
-        self._status = s
-        self._emit(s, s.t_rx_ns)
-        ws = self._waiters.get("_STATUS")
-        if ws:
-            for w in list(ws):
-                if not w.fut.done() and w.pred(s):
-                    w.fut.set_result(s)
-
-    def _on_attitude(self, m: Any, t_ns: int) -> None:
-        self._emit(convert.attitude_from_attitude(m), t_ns)
-
-    def _on_attitude_quaternion(self, m: Any, t_ns: int) -> None:
-        self._emit(convert.attitude_from_quaternion(m), t_ns)
-
-    def _on_highres_imu(self, m: Any, t_ns: int) -> None:
-        self._emit(convert.imu_from_highres(m), t_ns)
-
-    def _on_local_position(self, m: Any, t_ns: int) -> None:
-        self._emit(convert.local_position_from(m), t_ns)
-
-    def _on_distance(self, m: Any, t_ns: int) -> None:
-        s = convert.distance_from(m)
-        if s is not None:
-            self._emit(s, t_ns)
+        self._status_from_heartbeat(m, t_ns)
 
     def _on_statustext(self, m: Any, t_ns: int) -> None:
-        text = param_id_str(m.text)
-        self.statustexts.append((t_ns, m.severity, text))
-        log.log(_STATUSTEXT_LEVELS.get(m.severity, logging.INFO), "autopilot: %s", text)
+        self._statustext(t_ns, m.severity, param_id_str(m.text))
 
-
-def _msg_name(msg_id: int) -> str:
-    cls = M.mavlink_map.get(msg_id)
-    return cls.msgname if cls is not None else str(msg_id)

@@ -302,3 +302,73 @@ def sitl_cut(server: Any, cut: bool) -> None:
     link = server.links[0]
     link.port.set_receiver(None if cut else link.send)
 
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that was free a moment ago."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+#: Streams both link backends request from :func:`sitl_udp` in :func:`sitl_udp_link`.
+SITL_STREAM_RATES = {30: 200.0, 105: 100.0, 32: 50.0, 132: 50.0, 245: 5.0}
+
+
+@contextlib.asynccontextmanager
+async def sitl_udp_link(link_cls: Any) -> AsyncIterator[tuple[Any, Any, dict[str, int]]]:
+    """:func:`sitl_udp` and a started ``link_cls(url, stream_rates=SITL_STREAM_RATES)`` listening
+    on the SITL's remote port; yields ``(link, server, names)``, ``names`` counting the received
+    messages by name. The link is closed on exit."""
+    port = free_udp_port()
+    async with sitl_udp(port) as server:
+        link = link_cls(f"udpin://127.0.0.1:{port}", stream_rates=SITL_STREAM_RATES)
+        names: dict[str, int] = {}
+        link.add_message_listener(lambda d, n, f, raw, t: names.__setitem__(n, names.get(n, 0) + 1)
+                                  if d == "in" else None)
+        await link.start(timeout_s=5.0)
+        try:
+            yield link, server, names
+        finally:
+            await link.close()
+
+
+async def sitl_udp_flight(link: Any, names: dict[str, int], t_boot_ms: Any, status_timeout_s: float,
+                          extra_counts: dict[str, tuple[int, int]] | None = None) -> None:
+    """The flow every link backend flies against :func:`sitl_udp` (``link`` and ``names`` from
+    :func:`sitl_udp_link`).
+
+    Checks the streams over one second (``extra_counts``: more ``name -> (min, max)``), arms,
+    sees OFFBOARD refused (TEMPORARILY_REJECTED) before any setpoint and accepted after 1.2 s of
+    them (stamped ``t_boot_ms()``), holds, force-disarms, writes INT32 and REAL32 parameters and
+    reads one back.
+    """
+    from companion.errors import CommandRejected
+    from companion.types import RateThrustSetpoint
+    import pytest
+
+    assert all(r == 0 for r in link.stream_results.values()), link.stream_results
+    names.clear()
+    await asyncio.sleep(1.0)
+    counts = {"ATTITUDE": (140, 230), "HIGHRES_IMU": (70, 120), "LOCAL_POSITION_NED": (35, 60),
+              **(extra_counts or {})}
+    for name, (lo, hi) in counts.items():
+        assert lo <= names.get(name, 0) <= hi, (name, names.get(name, 0))
+    await link.arm()
+    await link.wait_for_status(lambda s: s.armed, timeout_s=status_timeout_s)
+    with pytest.raises(CommandRejected) as ei:
+        await link.set_px4_mode(6)
+    assert ei.value.result == 1
+    t_end = time.monotonic() + 1.2
+    while time.monotonic() < t_end:
+        link.send_rates(RateThrustSetpoint(0.0, 0.0, 0.0, 0.05), t_boot_ms())
+        await asyncio.sleep(0.01)
+    await link.set_px4_mode(6)
+    await link.wait_for_status(lambda s: s.main_mode == 6, timeout_s=status_timeout_s)
+    await link.hold()
+    await link.disarm(force=True)
+    assert await link.param_set("COM_OBL_RC_ACT", 4, 6) == 4
+    assert await link.param_read("COM_OBL_RC_ACT") == (4, 6)
+    assert await link.param_set("COM_OF_LOSS_T", 0.5, 9) == 0.5

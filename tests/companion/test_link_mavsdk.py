@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import socket
 import time
 from typing import Any, AsyncIterator, Awaitable, Callable
 
@@ -16,7 +15,7 @@ from companion.link.factory import open_link
 from companion.link.mavsdk_link import FLIGHT_MODE_TO_PX4, MavsdkLink
 from companion.types import (AttitudeSample, DistanceSample, ImuSample, LocalPositionSample,
                              RateThrustSetpoint, VehicleStatus)
-from fake_autopilot import UdpFakeAutopilot, sitl_cut, sitl_udp
+from fake_autopilot import UdpFakeAutopilot, free_udp_port, sitl_cut, sitl_udp_flight, sitl_udp_link
 
 pytestmark = pytest.mark.realtime
 
@@ -26,14 +25,6 @@ def run(fn: Callable[[], Awaitable[Any]], timeout_s: float = 30.0) -> Any:
         async with asyncio.timeout(timeout_s):
             return await fn()
     return asyncio.run(main())
-
-
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 @contextlib.asynccontextmanager
@@ -234,43 +225,12 @@ def test_mavsdk_link_factory_and_mode_table() -> None:
 
 def test_mavsdk_link_sitl_udp_realtime() -> None:
     async def body() -> None:
-        port = free_udp_port()
-        async with sitl_udp(port) as server:
-            sim = server.sim
-            link = MavsdkLink(f"udpin://127.0.0.1:{port}",
-                              stream_rates={30: 200.0, 105: 100.0, 32: 50.0, 132: 50.0, 245: 5.0})
-            names: dict[str, int] = {}
-            link.add_message_listener(lambda d, n, f, raw, t: names.__setitem__(n, names.get(n, 0) + 1)
-                                      if d == "in" else None)
-            await link.start(timeout_s=5.0)
-            try:
-                assert all(r == 0 for r in link.stream_results.values()), link.stream_results
-                names.clear()
-                await asyncio.sleep(1.0)
-                assert 140 <= names.get("ATTITUDE", 0) <= 230
-                assert 70 <= names.get("HIGHRES_IMU", 0) <= 120
-                assert 35 <= names.get("LOCAL_POSITION_NED", 0) <= 60
-                assert 3 <= names.get("EXTENDED_SYS_STATE", 0) <= 7   # ours (5 Hz) won over Action's 1 Hz
+        async with sitl_udp_link(MavsdkLink) as (link, server, names):
+            # EXTENDED_SYS_STATE: ours (5 Hz) won over Action's 1 Hz; t_boot_ms is MAVSDK's own
+            await sitl_udp_flight(link, names, lambda: 0, status_timeout_s=3,
+                                  extra_counts={"EXTENDED_SYS_STATE": (3, 7)})
+            assert server.sim.endpoint.stats.get("setpoints_accepted", 0) > 100
+            sitl_cut(server, True)
+            with pytest.raises(LinkTimeout):
                 await link.arm()
-                await link.wait_for_status(lambda s: s.armed, timeout_s=3)
-                with pytest.raises(CommandRejected) as ei:
-                    await link.set_px4_mode(6)       # MAVSDK: no setpoint set yet
-                assert ei.value.result == 1
-                t_end = time.monotonic() + 1.2
-                while time.monotonic() < t_end:
-                    link.send_rates(RateThrustSetpoint(0.0, 0.0, 0.0, 0.05), 0)
-                    await asyncio.sleep(0.01)
-                await link.set_px4_mode(6)
-                await link.wait_for_status(lambda s: s.main_mode == 6, timeout_s=3)
-                assert sim.endpoint.stats.get("setpoints_accepted", 0) > 100
-                await link.hold()
-                await link.disarm(force=True)
-                assert await link.param_set("COM_OBL_RC_ACT", 4, 6) == 4
-                assert await link.param_read("COM_OBL_RC_ACT") == (4, 6)
-                assert await link.param_set("COM_OF_LOSS_T", 0.5, 9) == 0.5
-                sitl_cut(server, True)
-                with pytest.raises(LinkTimeout):
-                    await link.arm()
-            finally:
-                await link.close()
     run(body, 60)

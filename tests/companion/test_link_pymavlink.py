@@ -22,7 +22,8 @@ from companion.link.pymavlink_link import DEFAULT_STREAM_RATES, PymavlinkLink
 from companion.link.transport import MemoryTransport
 from companion.types import (AttitudeSample, DistanceSample, ImuSample, LocalPositionSample,
                              RateThrustSetpoint, VehicleStatus)
-from fake_autopilot import FakeAutopilot, LockstepDriver, UdpFakeAutopilot, sitl_cut, sitl_port, sitl_udp
+from fake_autopilot import (FakeAutopilot, LockstepDriver, UdpFakeAutopilot, sitl_cut, sitl_port,
+                            sitl_udp_flight, sitl_udp_link)
 
 S = 1_000_000_000
 
@@ -605,59 +606,18 @@ def test_pymavlink_link_sitl_lockstep_param_fetch_all() -> None:
     run(body, 60)
 
 
-def _free_udp_port() -> int:
-    import socket
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.bind(("127.0.0.1", 0))
-    port = sock.getsockname()[1]
-    sock.close()
-    return port
-
-
 @pytest.mark.realtime
 def test_pymavlink_link_sitl_udp_realtime() -> None:
     """Like PX4 SITL: the SITL sends to our udpin port, we learn its address from the first datagram."""
     async def body() -> None:
-        port = _free_udp_port()
-        async with sitl_udp(port) as server:
-            sim = server.sim
-            link = PymavlinkLink(f"udpin://127.0.0.1:{port}",
-                                 stream_rates={30: 200.0, 105: 100.0, 32: 50.0, 132: 50.0, 245: 5.0})
-            names: dict[str, int] = {}
-            link.add_message_listener(lambda d, n, f, raw, t: names.__setitem__(n, names.get(n, 0) + 1)
-                                      if d == "in" else None)
-            await link.start(timeout_s=5.0)
-            try:
-                assert link.transport.peer[1] == sitl_port(server)
-                assert all(r == 0 for r in link.stream_results.values()), link.stream_results
-                names.clear()
-                await asyncio.sleep(1.0)
-                assert 140 <= names.get("ATTITUDE", 0) <= 230
-                assert 70 <= names.get("HIGHRES_IMU", 0) <= 120
-                assert 35 <= names.get("LOCAL_POSITION_NED", 0) <= 60
-                await link.arm()
-                await link.wait_for_status(lambda s: s.armed, timeout_s=2)
-                with pytest.raises(CommandRejected) as ei:
-                    await link.set_px4_mode(6)
-                assert ei.value.result == 1
-                t_end = time.monotonic() + 1.2
-                while time.monotonic() < t_end:
-                    link.send_rates(RateThrustSetpoint(0.0, 0.0, 0.0, 0.05), int(sim.t_s * 1000))
-                    await asyncio.sleep(0.01)
-                await link.set_px4_mode(6)
-                await link.wait_for_status(lambda s: s.main_mode == 6, timeout_s=2)
-                await link.hold()
-                await link.disarm(force=True)
-                assert await link.param_set("COM_OBL_RC_ACT", 4, 6) == 4
-                assert await link.param_read("COM_OBL_RC_ACT") == (4, 6)
-                assert await link.param_set("COM_OF_LOSS_T", 0.5, 9) == 0.5
-                sitl_cut(server, True)
-                t0 = time.monotonic()
-                with pytest.raises(LinkTimeout):
-                    await link.command_long(400, 1, timeout_s=0.3, retries=1)
-                assert 0.5 < time.monotonic() - t0 < 2.0
-                sitl_cut(server, False)
-                await link.arm()
-            finally:
-                await link.close()
+        async with sitl_udp_link(PymavlinkLink) as (link, server, names):
+            assert link.transport.peer[1] == sitl_port(server)
+            await sitl_udp_flight(link, names, lambda: int(server.sim.t_s * 1000), status_timeout_s=2)
+            sitl_cut(server, True)
+            t0 = time.monotonic()
+            with pytest.raises(LinkTimeout):
+                await link.command_long(400, 1, timeout_s=0.3, retries=1)
+            assert 0.5 < time.monotonic() - t0 < 2.0
+            sitl_cut(server, False)
+            await link.arm()
     run(body, 60)
