@@ -230,7 +230,8 @@ def _open_recorder(path: str | None, cfg, *, lockstep: bool = False, live: Any =
     from companion.recording.base import NullRecorder
     if not path and live is None:
         return NullRecorder()
-    from companion.recording.mcap_recorder import McapLogHandler, McapRecorder
+    from companion.recording.log_handler import McapLogHandler
+    from companion.recording.mcap_recorder import McapRecorder
     rec = McapRecorder(path or None, block_when_full=lockstep, threaded=not lockstep, live=live,
                        run_metadata={k: str(v) for k, v in (metadata or {}).items()})
     for f in params_files or []:
@@ -457,10 +458,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "demo":
             return _demo(args)
         if args.cmd == "replay":
-            from companion.recording.replay import main_replay
+            from companion.recording.replay_cli import main_replay
             return main_replay(argv[1:])
         if args.cmd == "report":
-            from companion.recording.replay import main_report
+            from companion.recording.replay_cli import main_report
             return main_report(argv[1:])
         if args.cmd == "params":
             return asyncio.run(_params(args))

@@ -288,18 +288,10 @@ def sample_conditions(seed: int, index: int, envelope: Envelope) -> Conditions:
 def code_fingerprint() -> str:
     """SHA-256 (first 16 hex digits) over the source of the ``companion`` and ``sitl`` packages
     (every ``*.py``, by relative path): equal fingerprints = the same landing code."""
-    import hashlib
-
     import companion
     import sitl
-    h = hashlib.sha256()
-    for pkg in (companion, sitl):
-        root = Path(pkg.__file__).resolve().parent
-        for f in sorted(root.rglob("*.py")):
-            h.update(str(f.relative_to(root.parent)).encode())
-            h.update(b"\0")
-            h.update(f.read_bytes())
-    return h.hexdigest()[:16]
+    from companion.recording.provenance import code_digest
+    return code_digest(Path(companion.__file__).parent, Path(sitl.__file__).parent)[:16]
 
 
 def code_changed_since(envelope: Envelope) -> str | None:

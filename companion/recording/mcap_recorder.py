@@ -13,19 +13,18 @@ File layout
   caller passes in ``run_metadata``: seed, slope, vehicle, ...), then the metadata and attachments
   the application adds (``config_json``, params files) — all at the start of the data section so
   they survive a crash.
-- One channel per topic, message encoding ``json``, one ``jsonschema`` schema per topic. The schema
-  is built from the first message's fields (numbers → ``number``, bools → ``boolean``, strings →
-  ``string``, lists → ``array``, dicts → ``object``). Later messages may add fields (kept; JSON
-  Schema allows extra properties). A field whose JSON type differs from the schema's is written as
-  ``null`` and counted in :attr:`RecorderStats.type_changes`.
-- JSON has no NaN/Infinity: non-finite floats are written as ``null``. When a message held
-  ``±inf`` the string field ``_nonfinite`` lists where (``"max_m=inf;pos_ned_m.2=-inf"``) so that
-  the replay can restore it exactly (``null`` alone means NaN).
+- One channel per topic, message encoding ``json``, one ``jsonschema`` schema per topic, built
+  from the first message's fields (:mod:`companion.recording.schemas`). Later messages may add
+  fields (kept; JSON Schema allows extra properties). A field whose JSON type differs from the
+  schema's is written as ``null`` and counted in :attr:`RecorderStats.type_changes`.
+- Non-finite floats are written as ``null``, with ``_nonfinite`` saying where ``±inf`` was
+  (:mod:`companion.recording.jsonenc`, which also restores them for the reader).
 - ``/link/in/<MSG>``, ``/link/out/<MSG>``: decoded MAVLink fields (arrays as lists, bytes as hex)
   plus ``raw_hex`` of the frame.
-- ``/log``: ``foxglove.Log`` (see :class:`McapLogHandler`); ``/pose``: ``foxglove.PoseInFrame`` in
-  frame ``ned`` derived from each ``/estimate``; ``/tf``: one static ``foxglove.FrameTransform``
-  ``world`` (z up, ENU) ← ``ned`` so Foxglove's 3D panel shows the pose upright.
+- ``/log``: ``foxglove.Log`` (see :mod:`companion.recording.log_handler`); ``/pose``:
+  ``foxglove.PoseInFrame`` in frame ``ned`` derived from each ``/estimate``; ``/tf``: one static
+  ``foxglove.FrameTransform`` ``world`` (z up, ENU) ← ``ned`` so Foxglove's 3D panel shows the
+  pose upright.
 - ``/recorder/stats`` at every flush: messages written, dropped, queue depth, type changes.
 - ``log_time`` = ``publish_time`` = the ``t_ns`` the application gives (its clock). ``sequence`` is
   one counter over the whole file in write order (= the order of the ``log`` calls), so a reader can
@@ -33,7 +32,8 @@ File layout
 
 Crash safety: a chunk is finished and flushed every ``flush_interval_s`` (and whenever it exceeds
 ``chunk_size`` uncompressed bytes), so after ``kill -9`` everything older than about
-``flush_interval_s`` + one poll interval is readable with :func:`companion.recording.replay.read_log`.
+``flush_interval_s`` + one poll interval is readable with
+:func:`companion.recording.log_reader.read_log`.
 """
 
 from __future__ import annotations
@@ -41,302 +41,28 @@ from __future__ import annotations
 import atexit
 import collections
 import dataclasses
-import datetime as _dt
-import enum
 import json
 import logging
 import math
 import os
-import platform
-import socket
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
-from mcap.data_stream import RecordBuilder
-from mcap.records import ChunkIndex
 from mcap.writer import CompressionType, Writer
 
-try:                                   # ~8x faster JSON encoding (declared dependency; json fallback)
-    import orjson as _orjson
-except ImportError:  # pragma: no cover
-    _orjson = None
-
-from companion.errors import CompanionError
+from companion.recording.errors import RecordingError
+from companion.recording.jsonenc import dumps, dumps_fast, dumps_marking_nonfinite, kind
+from companion.recording.mcap_write import NoFile, NoFileWriter, PackedRecords, pack_chunk_indexes
+from companion.recording.provenance import collect_run_metadata
+from companion.recording.schemas import log_message, pose_message, static_tf, topic_schema
 
 log = logging.getLogger(__name__)
 
-__all__ = ["McapRecorder", "McapLogHandler", "RecorderStats", "RecordingError",
-           "LOG_SCHEMA", "POSE_IN_FRAME_SCHEMA", "FRAME_TRANSFORM_SCHEMA", "collect_run_metadata",
-           "source_digest"]
+__all__ = ["McapRecorder", "RecorderStats", "RecordingError"]
 
 
-class RecordingError(CompanionError, OSError):
-    """The log file cannot be created or written."""
-
-
-# ----------------------------------------------------------------------------- Foxglove schemas
-_TIME = {"type": "object", "title": "time",
-         "properties": {"sec": {"type": "integer", "minimum": 0},
-                        "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}
-_VEC3 = {"title": "foxglove.Vector3", "type": "object",
-         "properties": {k: {"type": "number"} for k in "xyz"}, "required": ["x", "y", "z"]}
-_QUAT = {"title": "foxglove.Quaternion", "type": "object",
-         "properties": {k: {"type": "number"} for k in "xyzw"}, "required": ["x", "y", "z", "w"]}
-
-#: ``foxglove.Log`` (foxglove-sdk ``schemas/jsonschema/Log.json``, without the optional lineage)
-LOG_SCHEMA: dict[str, Any] = {
-    "title": "foxglove.Log", "description": "A log message", "type": "object",
-    "properties": {
-        "timestamp": {**_TIME, "description": "Timestamp of log message"},
-        "level": {"title": "foxglove.LogLevel", "description": "Log level", "oneOf": [
-            {"title": t, "const": i} for i, t in
-            enumerate(("UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL"))]},
-        "message": {"type": "string", "description": "Log message"},
-        "name": {"type": "string", "description": "Process or node name"},
-        "file": {"type": "string", "description": "Filename"},
-        "line": {"type": "integer", "minimum": 0, "description": "Line number in the file"},
-    },
-    "required": ["timestamp", "level", "message", "name", "file", "line"],
-}
-
-#: ``foxglove.PoseInFrame`` (foxglove-sdk ``schemas/jsonschema/PoseInFrame.json``)
-POSE_IN_FRAME_SCHEMA: dict[str, Any] = {
-    "title": "foxglove.PoseInFrame",
-    "description": "A timestamped pose for an object or reference frame in 3D space",
-    "type": "object",
-    "properties": {
-        "timestamp": {**_TIME, "description": "Timestamp of pose"},
-        "frame_id": {"type": "string", "description": "Frame of reference for pose position and orientation"},
-        "pose": {"title": "foxglove.Pose", "description": "Pose in 3D space", "type": "object",
-                 "properties": {"position": _VEC3, "orientation": _QUAT},
-                 "required": ["position", "orientation"]},
-    },
-    "required": ["timestamp", "frame_id", "pose"],
-}
-
-#: ``foxglove.FrameTransform`` (foxglove-sdk ``schemas/jsonschema/FrameTransform.json``)
-FRAME_TRANSFORM_SCHEMA: dict[str, Any] = {
-    "title": "foxglove.FrameTransform",
-    "description": "A transform between two reference frames in 3D space",
-    "type": "object",
-    "properties": {
-        "timestamp": {**_TIME, "description": "Timestamp of transform"},
-        "parent_frame_id": {"type": "string", "description": "Name of the parent frame"},
-        "child_frame_id": {"type": "string", "description": "Name of the child frame"},
-        "translation": _VEC3,
-        "rotation": _QUAT,
-    },
-    "required": ["timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"],
-}
-
-_FOXGLOVE_TOPICS = {"/log": LOG_SCHEMA, "/pose": POSE_IN_FRAME_SCHEMA, "/tf": FRAME_TRANSFORM_SCHEMA}
-
-_NONFINITE_KEY = "_nonfinite"
-_NONFINITE_PROP = {"type": "string",
-                   "description": "where this message held ±inf (written as null); null alone means NaN"}
-
-# NED -> ENU ("world", z up): x_enu = y_ned, y_enu = x_ned, z_enu = -z_ned: a half turn about (1,1,0)/√2
-_NED_IN_WORLD_Q = {"x": math.sqrt(0.5), "y": math.sqrt(0.5), "z": 0.0, "w": 0.0}
-
-# Python logging level -> foxglove.LogLevel
-def _fox_level(levelno: int) -> int:
-    if levelno <= 0:
-        return 0
-    if levelno <= logging.DEBUG:
-        return 1
-    if levelno <= logging.INFO:
-        return 2
-    if levelno <= logging.WARNING:
-        return 3
-    if levelno <= logging.ERROR:
-        return 4
-    return 5
-
-
-# ----------------------------------------------------------------------------- JSON helpers
-_K_NUMBER, _K_BOOL, _K_STRING, _K_ARRAY, _K_OBJECT = "number", "boolean", "string", "array", "object"
-
-
-def _kind(v: Any) -> str | None:
-    """JSON type of a Python value as it will be written; None for ``None`` (fits any type)."""
-    if v is None:
-        return None
-    if isinstance(v, bool):
-        return _K_BOOL
-    if isinstance(v, (int, float)):
-        return _K_NUMBER
-    if isinstance(v, str):
-        return _K_STRING
-    if isinstance(v, (list, tuple)):
-        return _K_ARRAY
-    if isinstance(v, dict):
-        return _K_OBJECT
-    if isinstance(v, (bytes, bytearray, memoryview)):
-        return _K_STRING
-    if isinstance(v, enum.Enum):
-        return _kind(v.value)
-    tolist = getattr(v, "tolist", None)     # numpy scalars and arrays
-    if tolist is not None:
-        return _kind(tolist())
-    return _K_STRING
-
-
-def _prop_schema(v: Any) -> dict[str, Any]:
-    """JSON Schema of one field, in the subset Foxglove's jsonschema parser accepts."""
-    if isinstance(v, enum.Enum):
-        v = v.value
-    elif hasattr(v, "tolist") and not isinstance(v, (bool, int, float, str)):
-        v = v.tolist()
-    k = _kind(v)
-    if k is None:                   # unknown yet: the telemetry here is numeric unless shown otherwise
-        return {"type": _K_NUMBER}
-    if k == _K_ARRAY:
-        first = next((x for x in v if x is not None), None)
-        item = _prop_schema(first) if first is not None else {"type": _K_NUMBER}
-        if item.get("type") == _K_ARRAY:   # Foxglove has no nested arrays: flatten the declaration
-            item = {"type": _K_NUMBER}
-        return {"type": _K_ARRAY, "items": item}
-    if k == _K_OBJECT:
-        return {"type": _K_OBJECT, "properties": {str(a): _prop_schema(b) for a, b in v.items()}}
-    return {"type": k}
-
-
-def _default(o: Any) -> Any:
-    """``json.dumps`` fallback: bytes as hex, numpy via tolist, enums by value, else str."""
-    if isinstance(o, (bytes, bytearray, memoryview)):
-        return bytes(o).hex()
-    if isinstance(o, enum.Enum):
-        return o.value
-    tolist = getattr(o, "tolist", None)
-    if tolist is not None:
-        return tolist()
-    if dataclasses.is_dataclass(o) and not isinstance(o, type):
-        return {f.name: getattr(o, f.name) for f in dataclasses.fields(o)}
-    return str(o)
-
-
-def _sanitize(v: Any, path: str, infs: list[str]) -> Any:
-    """Copy of ``v`` with non-finite floats as None (±inf noted in ``infs``), bytes as hex, lists."""
-    if isinstance(v, float):
-        if math.isfinite(v):
-            return v
-        if v != v:
-            return None
-        infs.append(f"{path}={'inf' if v > 0 else '-inf'}")
-        return None
-    if isinstance(v, (bool, int, str)) or v is None:
-        return v
-    if isinstance(v, (list, tuple)):
-        return [_sanitize(x, f"{path}.{i}", infs) for i, x in enumerate(v)]
-    if isinstance(v, dict):
-        return {str(k): _sanitize(x, f"{path}.{k}" if path else str(k), infs) for k, x in v.items()}
-    if isinstance(v, (bytes, bytearray, memoryview)):
-        return bytes(v).hex()
-    if isinstance(v, enum.Enum):
-        return _sanitize(v.value, path, infs)
-    tolist = getattr(v, "tolist", None)
-    if tolist is not None:
-        return _sanitize(tolist(), path, infs)
-    return _default(v)
-
-
-_dumps = json.JSONEncoder(allow_nan=False, separators=(",", ":"), default=_default).encode
-
-
-def _dumps_fast(fields: dict[str, Any]) -> bytes:
-    """``_dumps(fields).encode()``, through orjson when it can (same values; the float text may
-    differ, e.g. ``1e-5`` for ``1e-05``).
-
-    orjson writes NaN and ±inf as ``null`` without a word, so output containing ``null`` goes the
-    standard library's way (which raises ValueError on a non-finite float: the caller's slow path
-    then marks where ±inf was). Whatever orjson refuses (non-str keys, ints beyond 64 bits) too.
-
-    Raises
-    ------
-    ValueError
-        A non-finite float (from ``_dumps``).
-    TypeError
-        Not JSON-encodable at all.
-    """
-    if _orjson is not None:
-        try:
-            data = _orjson.dumps(fields, default=_default)
-        except TypeError:              # (orjson.JSONEncodeError is a TypeError)
-            data = b"null"
-        if b"null" not in data:
-            return data
-    return _dumps(fields).encode()
-
-
-# ----------------------------------------------------------------------------- run metadata
-def _git_revision(pkg_dir: Path) -> tuple[str, str]:
-    """(revision, dirty) of the checkout holding the package; ("unknown", "unknown") if none."""
-    try:
-        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=pkg_dir, capture_output=True,
-                             text=True, timeout=3.0)
-        if rev.returncode != 0:
-            return "unknown", "unknown"
-        # --no-optional-locks: read-only, never refreshes .git/index under other people's feet
-        st = subprocess.run(["git", "--no-optional-locks", "status", "--porcelain",
-                             "--untracked-files=no"], cwd=pkg_dir, capture_output=True, text=True,
-                            timeout=3.0)
-        dirty = "unknown" if st.returncode != 0 else ("true" if st.stdout.strip() else "false")
-        return rev.stdout.strip(), dirty
-    except (OSError, subprocess.SubprocessError):
-        return "unknown", "unknown"
-
-
-def source_digest() -> str:
-    """SHA-256 over the ``companion`` package's ``.py`` files (paths + contents).
-
-    Stored in the ``run`` metadata; the replay compares it with the running code, so a replay that
-    differs can tell "the code changed since the recording" from "the run is not deterministic".
-    """
-    import hashlib
-    root = Path(__file__).resolve().parents[1]
-    h = hashlib.sha256()
-    for f in sorted(root.rglob("*.py")):
-        try:
-            data = f.read_bytes()
-        except OSError:
-            continue
-        h.update(str(f.relative_to(root)).encode() + b"\0" + data + b"\0")
-    return h.hexdigest()
-
-
-def collect_run_metadata(extra: dict[str, Any] | None = None) -> dict[str, str]:
-    """Metadata ``run``: start wall time, versions, git revision, host, plus ``extra`` (str()-ed)."""
-    from importlib import metadata as im
-    now = time.time_ns()
-    out: dict[str, str] = {
-        "start_wall_time_ns": str(now),
-        "start_wall_time": _dt.datetime.fromtimestamp(now / 1e9, _dt.timezone.utc).isoformat(),
-        "python": platform.python_version(),
-        "platform": platform.platform(),
-        "hostname": socket.gethostname(),
-        "pid": str(os.getpid()),
-        "argv": json.dumps(sys.argv),
-    }
-    for dist in ("slope-lander", "numpy", "scipy", "mcap", "pymavlink", "mavsdk", "matplotlib",
-                 "zstandard", "lz4"):
-        try:
-            out[f"version_{dist}"] = im.version(dist)
-        except im.PackageNotFoundError:
-            pass
-    rev, dirty = _git_revision(Path(__file__).resolve().parents[1])
-    out["git_revision"] = rev
-    out["git_dirty"] = dirty
-    out["source_sha256"] = source_digest()
-    for k, v in (extra or {}).items():
-        out[str(k)] = v if isinstance(v, str) else json.dumps(v, default=str)
-    return out
-
-
-# ----------------------------------------------------------------------------- recorder
 @dataclasses.dataclass(slots=True)
 class RecorderStats:
     """Counters of one recorder; read them with :attr:`McapRecorder.stats` (a copy)."""
@@ -371,63 +97,6 @@ class _Channel:
         self.kinds = kinds              # field -> JSON kind declared in the schema (None: open)
         self.ok_sigs: set[tuple] = set()
         self.live: Any = None           # the live view's channel (FoxgloveLive.channel), if any
-
-
-class _PackedRecords:
-    """Summary records already serialized: what the mcap ``Writer`` keeps per chunk, packed.
-
-    The ``Writer`` keeps one :class:`mcap.records.ChunkIndex` per chunk for the summary (a
-    dataclass with a dict of message-index offsets per channel: ~2.6 KB of Python objects per
-    chunk with ~30 channels, ~0.4 MB per minute at the 2-3 chunks/s of a flight). Stored as the
-    bytes the summary will hold it is ~0.4 KB. ``Writer.finish`` only calls ``write(builder)`` on
-    each entry of its list, so one of these in place of the ChunkIndex objects writes the same
-    summary, byte for byte.
-    """
-
-    __slots__ = ("data", "count")
-
-    def __init__(self) -> None:
-        self.data = bytearray()
-        self.count = 0
-
-    def write(self, stream: RecordBuilder) -> None:
-        stream.write(bytes(self.data))
-
-
-class _NoFileWriter:
-    """Stands in for the mcap ``Writer`` when only the live view is wanted (no ``--log``)."""
-
-    def __init__(self) -> None:
-        self._ids = 0
-
-    def _next(self) -> int:
-        self._ids += 1
-        return self._ids
-
-    def start(self, *a: Any, **k: Any) -> None:
-        pass
-
-    def register_schema(self, *a: Any, **k: Any) -> int:
-        return self._next()
-
-    def register_channel(self, *a: Any, **k: Any) -> int:
-        return self._next()
-
-    def add_message(self, *a: Any, **k: Any) -> None:
-        pass
-
-    add_metadata = add_attachment = flush = finish = add_message
-
-
-class _NoFile:
-    def flush(self) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-    def fileno(self) -> int:
-        raise OSError("no log file")
 
 
 class McapRecorder:
@@ -523,7 +192,7 @@ class McapRecorder:
         self._failed: BaseException | None = None
         self.last_t_ns = 0              # newest t_ns seen by log(); McapLogHandler's default clock
         self._channels: dict[str, _Channel] = {}
-        self._packed = _PackedRecords()
+        self._packed = PackedRecords()
         self._next_flush = math.inf
         self._seq = 0
         self._tf_sent = False
@@ -531,9 +200,9 @@ class McapRecorder:
         if self.path is None:
             if live is None:
                 raise ValueError("McapRecorder needs a path or a live view")
-            self._file: Any = _NoFile()
+            self._file: Any = NoFile()
             self._fsync = False
-            self._writer: Any = _NoFileWriter()
+            self._writer: Any = NoFileWriter()
         else:
             try:
                 self._file = open(self.path, "wb")
@@ -735,25 +404,7 @@ class McapRecorder:
         if self._fsync:
             os.fsync(self._file.fileno())
         self._stats.flushes += 1
-        self._pack_chunk_indexes()
-
-    def _pack_chunk_indexes(self) -> None:
-        """Replace the Writer's per-chunk ChunkIndex objects by their serialized bytes (bounded
-        memory: ~0.4 KB per chunk instead of ~2.6 KB). Leaves the list alone if it is not what
-        mcap 1.x keeps there (another mcap version: correct output wins over memory)."""
-        lst = getattr(self._writer, "_Writer__chunk_indices", None)
-        if not isinstance(lst, list) or not lst:
-            return
-        packed = self._packed
-        new = lst[1:] if lst[0] is packed else lst
-        if not new or not all(type(ci) is ChunkIndex for ci in new):
-            return
-        b = RecordBuilder()
-        for ci in new:
-            ci.write(b)
-        packed.data += b.end()
-        packed.count += len(new)
-        lst[:] = [packed]
+        pack_chunk_indexes(self._writer, self._packed)
 
     def _maybe_flush(self) -> None:
         now = time.monotonic()
@@ -812,22 +463,7 @@ class McapRecorder:
                                         media_type=extra, data=fields)
 
     def _channel(self, topic: str, fields: dict[str, Any]) -> _Channel:
-        schema = _FOXGLOVE_TOPICS.get(topic)
-        if schema is None:
-            props = {str(k): _prop_schema(v) for k, v in fields.items()}
-            if topic == "/core/sample":     # one schema for every sample kind: the union of fields
-                for k, v in _sample_union_props().items():
-                    props.setdefault(k, v)
-            props.setdefault(_NONFINITE_KEY, _NONFINITE_PROP)
-            name = "slope_lander" + topic.replace("/", ".")
-            schema = {"title": name, "type": "object", "properties": props}
-            kinds = {k: v.get("type") for k, v in props.items()}
-            for k, v in fields.items():
-                if v is None:           # declared "number" for Foxglove, but the first value decides
-                    kinds[str(k)] = None
-        else:
-            name = schema["title"]
-            kinds = {}
+        name, schema, kinds = topic_schema(topic, fields)
         schema_data = json.dumps(schema).encode()
         sid = self._writer.register_schema(name, "jsonschema", schema_data)
         cid = self._writer.register_channel(topic, "json", sid)
@@ -846,7 +482,7 @@ class McapRecorder:
         try:
             if sig in ch.ok_sigs:
                 try:
-                    data = _dumps_fast(fields)
+                    data = dumps_fast(fields)
                 except ValueError:          # a non-finite float somewhere
                     data = self._encode_slow(ch, fields, check=False)
             else:
@@ -867,10 +503,10 @@ class McapRecorder:
             for k, v in fields.items():
                 want = kinds.get(k, _MISSING)
                 if want is _MISSING:
-                    kinds[k] = _kind(v)
+                    kinds[k] = kind(v)
                     self._stats.extra_fields += 1
                     continue
-                got = _kind(v)
+                got = kind(v)
                 if got is None:
                     continue
                 if want is None:        # declared from a None: the first real value decides
@@ -884,15 +520,7 @@ class McapRecorder:
                     self._stats.type_changes[f"{ch.topic}.{k}"] += 1
             if clean and sig is not None:
                 ch.ok_sigs.add(sig)
-        try:
-            return _dumps(out)
-        except ValueError:
-            pass
-        infs: list[str] = []
-        clean_out = {str(k): _sanitize(v, str(k), infs) for k, v in out.items()}
-        if infs:
-            clean_out[_NONFINITE_KEY] = ";".join(infs)
-        return _dumps(clean_out)
+        return dumps_marking_nonfinite(out)
 
     def _add(self, ch: _Channel, t_ns: int, data: str | bytes) -> bytes:
         t_ns = int(t_ns)                    # validated here: a bad value inside the mcap Writer
@@ -910,48 +538,24 @@ class McapRecorder:
         return raw
 
     # ----------------------------------------------------------- derived / well-known topics
-    @staticmethod
-    def _stamp(t_ns: int) -> dict[str, int]:
-        t_ns = max(0, int(t_ns))
-        return {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000}
-
     def _write_log(self, t_ns: int, fields: dict[str, Any]) -> None:
-        lvl = fields.get("level", 2)
-        msg = {"timestamp": self._stamp(t_ns),
-               "level": lvl if isinstance(lvl, int) and 0 <= lvl <= 5 else 0,
-               "message": str(fields.get("message", "")),
-               "name": str(fields.get("name", "")),
-               "file": str(fields.get("file", "")),
-               "line": max(0, int(fields.get("line", 0) or 0))}
+        msg = log_message(t_ns, fields)
         ch = self._channels.get("/log") or self._channel("/log", msg)
-        self._add(ch, t_ns, _dumps(msg))
+        self._add(ch, t_ns, dumps(msg))
 
     def _write_pose(self, t_ns: int, e: dict[str, Any]) -> None:
-        try:
-            roll, pitch, yaw = float(e["roll_rad"]), float(e["pitch_rad"]), float(e["yaw_rad"])
-            pos = {"x": float(e["north_m"]), "y": float(e["east_m"]), "z": float(e["down_m"])}
-        except (KeyError, TypeError, ValueError):
+        msg = pose_message(t_ns, e)
+        if msg is None:
             return
-        if not all(math.isfinite(v) for v in (roll, pitch, yaw, *pos.values())):
-            return
-        cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-        cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-        cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-        q = {"x": sr * cp * cy - cr * sp * sy, "y": cr * sp * cy + sr * cp * sy,
-             "z": cr * cp * sy - sr * sp * cy, "w": cr * cp * cy + sr * sp * sy}  # ZYX Euler -> (x,y,z,w)
-        stamp = self._stamp(t_ns)
         if not self._tf_sent:
             self._tf_sent = True
-            tf = {"timestamp": stamp, "parent_frame_id": "world", "child_frame_id": "ned",
-                  "translation": {"x": 0.0, "y": 0.0, "z": 0.0}, "rotation": _NED_IN_WORLD_Q}
+            tf = static_tf(msg["timestamp"])
             ch = self._channels.get("/tf") or self._channel("/tf", tf)
-            raw = self._add(ch, t_ns, _dumps(tf))
+            raw = self._add(ch, t_ns, dumps(tf))
             if ch.live is not None:
                 self._live_tf = (ch, raw)
-        msg = {"timestamp": stamp, "frame_id": "ned",
-               "pose": {"position": pos, "orientation": q}}
         ch = self._channels.get("/pose") or self._channel("/pose", msg)
-        self._add(ch, t_ns, _dumps(msg))
+        self._add(ch, t_ns, dumps(msg))
 
     def _write_stats(self) -> None:
         st = self._stats
@@ -962,53 +566,5 @@ class McapRecorder:
         self._write_message("/recorder/stats", self.last_t_ns, fields)
 
 
+
 _MISSING = object()
-
-
-def _sample_union_props() -> dict[str, Any]:
-    """Schema properties of every sample dataclass the core consumes (``/core/sample``)."""
-    from companion import types as t
-    props: dict[str, Any] = {"kind": {"type": _K_STRING}}
-    for cls in (t.AttitudeSample, t.ImuSample, t.LocalPositionSample, t.DistanceSample):
-        for f in dataclasses.fields(cls):
-            tp = str(f.type)
-            if tp.startswith("tuple"):
-                props.setdefault(f.name, {"type": _K_ARRAY, "items": {"type": _K_NUMBER}})
-            elif tp == "bool":
-                props.setdefault(f.name, {"type": _K_BOOL})
-            else:
-                props.setdefault(f.name, {"type": _K_NUMBER})
-    return props
-
-
-class McapLogHandler(logging.Handler):
-    """A :class:`logging.Handler` that forwards records to ``/log`` (foxglove.Log) of a recorder.
-
-    Parameters
-    ----------
-    recorder : McapRecorder (or any object with ``log(topic, t_ns, fields)``)
-    clock : object with ``now_ns()``, optional
-        The application clock for log_time. Default: the newest ``t_ns`` the recorder has seen,
-        which keeps log lines on the application's timeline without needing the clock.
-    level : int
-    """
-
-    def __init__(self, recorder: Any, clock: Any = None, level: int = logging.NOTSET) -> None:
-        super().__init__(level)
-        self.recorder = recorder
-        self.clock = clock
-
-    def emit(self, record: logging.LogRecord) -> None:
-        try:
-            msg = self.format(record) if self.formatter is not None else record.getMessage()
-            if record.exc_info and self.formatter is None:
-                msg = f"{msg}\n{logging.Formatter().formatException(record.exc_info)}"
-            if self.clock is not None:
-                t_ns = self.clock.now_ns()
-            else:
-                t_ns = getattr(self.recorder, "last_t_ns", 0)
-            self.recorder.log("/log", t_ns, {"level": _fox_level(record.levelno), "message": msg,
-                                             "name": record.name, "file": record.pathname or "",
-                                             "line": record.lineno or 0})
-        except Exception:  # noqa: BLE001 (logging must never raise)
-            self.handleError(record)

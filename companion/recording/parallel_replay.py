@@ -1,6 +1,6 @@
 """``companion replay`` end to end: the log read on one core while the flight core replays on the other.
 
-:func:`replay_log` is :func:`~companion.recording.replay.read_log` followed by
+:func:`replay_log` is :func:`~companion.recording.log_reader.read_log` followed by
 :func:`~companion.recording.replay.replay`, with the reading (decompression, index walk, JSON
 decoding) moved to a forked child process that streams the recorded calls to the parent chunk by
 chunk. The parent re-drives the FlightCore as the calls arrive, so the reading is hidden behind
@@ -39,10 +39,11 @@ import time
 from pathlib import Path
 from typing import Any, Iterable
 
-from companion.recording.replay import (CALL_COMMAND, CALL_SAMPLE, CALL_TICK, REPLAY_KEEP_TOPICS,
-                                        RecordedRun, ReplayError, ReplayReport, _Driver, _Progress,
-                                        before_last_tick, no_ticks_error, quiet_gc, read_log,
-                                        recorded_touchdown, replay, same_code, sample_classes)
+from companion.recording.compare import ReplayReport, recorded_touchdown
+from companion.recording.errors import ReplayError
+from companion.recording.log_reader import (CALL_COMMAND, CALL_SAMPLE, CALL_TICK, REPLAY_KEEP_TOPICS,
+                                            RecordedRun, quiet_gc, read_log, sample_classes)
+from companion.recording.replay import Driver, Progress, before_last_tick, no_ticks_error, replay, same_code
 
 __all__ = ["replay_log", "PARALLEL_MIN_BYTES"]
 
@@ -203,7 +204,7 @@ class _Sender:
                 "topic_counts": run.topic_counts, "metadata": run.metadata,
                 "attachments": run.attachments, "recorder_dropped": run.recorder_dropped,
                 "recorded_touchdown": recorded_touchdown(run),
-                "raw": {t: run._raw[t] for t in self.keep if t in run._raw}}
+                "raw": {t: run.raw[t] for t in self.keep if t in run.raw}}
         self.send(("end", info))
 
 
@@ -240,9 +241,9 @@ def _drive(path: Path, size: int, f: Any, overrides: dict[str, Any] | None, conf
     run = RecordedRun(path=path)
     calls = run.calls
     setpoints = run.setpoints
-    drv: _Driver | None = None
+    drv: Driver | None = None
     held: list[tuple[int, int, Any]] = []               # calls from the last tick seen on
-    prog = _Progress(size, progress, unit="bytes")
+    prog = Progress(size, progress, unit="bytes")
     seen_tick = False
     with f:
         for frame in _frames(f, path):
@@ -270,7 +271,7 @@ def _drive(path: Path, size: int, f: Any, overrides: dict[str, Any] | None, conf
             if last >= 0:
                 seen_tick = True
                 if drv is None and "config_json" in run.metadata:    # (else: build it at the end)
-                    drv = _Driver(run, overrides, config_file)
+                    drv = Driver(run, overrides, config_file)
             if last >= 0 and drv is not None:
                 drv.feed(held)
                 drv.feed(new[:last])
@@ -283,11 +284,11 @@ def _drive(path: Path, size: int, f: Any, overrides: dict[str, Any] | None, conf
     run.t_first_ns, run.t_last_ns = info["t_first_ns"], info["t_last_ns"]
     run.bad_samples, run.library = info["bad_samples"], info["library"]
     run.topic_counts, run.metadata, run.attachments = info["topic_counts"], info["metadata"], info["attachments"]
-    run._raw.update(info["raw"])
+    run.raw.update(info["raw"])
     if not seen_tick:
         raise no_ticks_error(run)
     if drv is None:
-        drv = _Driver(run, overrides, config_file)
+        drv = Driver(run, overrides, config_file)
     drv.feed(before_last_tick(held) if run.truncated else held)
     rep = drv.rep
     rep.truncated, rep.notice, rep.bad_samples = run.truncated, run.notice, run.bad_samples

@@ -25,7 +25,10 @@ from typing import Any
 
 import numpy as np
 
-from companion.recording.replay import CALL_COMMAND, RecordedRun, ReplayError, reference_key, replay
+from companion.recording.compare import reference_key
+from companion.recording.errors import ReplayError
+from companion.recording.log_reader import CALL_COMMAND, RecordedRun
+from companion.recording.replay import replay
 
 __all__ = ["make_report", "report_metrics"]
 

@@ -16,7 +16,8 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from companion.recording.mcap_recorder import McapLogHandler, McapRecorder, RecordingError
+from companion.recording.log_handler import McapLogHandler
+from companion.recording.mcap_recorder import McapRecorder, RecordingError
 from companion.recording.replay import read_log
 
 REPO = Path(__file__).resolve().parents[2]

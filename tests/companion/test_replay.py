@@ -22,8 +22,8 @@ import pytest
 from companion.clock import ManualClock
 from companion.errors import CompanionError, ConfigError
 from companion.recording.mcap_recorder import McapRecorder
-from companion.recording.replay import (CALL_COMMAND, CALL_SAMPLE, CALL_TICK, ReplayError,
-                                        main_replay, read_log, replay)
+from companion.recording.replay import CALL_COMMAND, CALL_SAMPLE, CALL_TICK, ReplayError, read_log, replay
+from companion.recording.replay_cli import main_replay
 from companion.types import AttitudeSample, DistanceSample, LocalPositionSample, RateThrustSetpoint
 
 REPO = Path(__file__).resolve().parents[2]
@@ -349,7 +349,7 @@ def test_replay_ctrl_c_is_a_one_line_exit_130(flight, monkeypatch, capsys):
     def interrupted(self, calls, prog=None):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(rp._Driver, "feed", interrupted)
+    monkeypatch.setattr(rp.Driver, "feed", interrupted)
     assert main_replay([str(flight), "--no-progress"]) == 130
     err = capsys.readouterr().err
     assert err.strip() == "companion replay: interrupted"
@@ -363,7 +363,7 @@ def test_companion_replay_cli_reads_in_a_forked_process(flight):
     assert big.stat().st_size > (1 << 20)
     code = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
             "import test_replay; test_replay.install_stub_controller(); "
-            "from companion.recording.replay import main_replay; "
+            "from companion.recording.replay_cli import main_replay; "
             f"sys.exit(main_replay([{str(big)!r}, '--json', '--no-progress']))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=REPO)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -458,7 +458,7 @@ def test_replay_is_fast(tmp_path, stub_controller):
 
 
 def test_report_writes_figures_and_summary(flight, tmp_path):
-    from companion.recording.replay import main_report
+    from companion.recording.replay_cli import main_report
     out = tmp_path / "report"
     assert main_report([str(flight), "--out", str(out)]) == 0
     names = {p.name for p in out.iterdir()}
@@ -474,7 +474,7 @@ def test_report_writes_figures_and_summary(flight, tmp_path):
 
 
 def test_report_of_truncated_log_and_bad_input(flight, tmp_path, capsys):
-    from companion.recording.replay import main_report
+    from companion.recording.replay_cli import main_report
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(flight.read_bytes()[: flight.stat().st_size // 2])
     assert main_report([str(cut), "--out", str(tmp_path / "r2")]) == 0
