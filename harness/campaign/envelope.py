@@ -286,21 +286,14 @@ def sample_conditions(seed: int, index: int, envelope: Envelope) -> Conditions:
 
 
 def code_fingerprint() -> str:
-    """SHA-256 (first 16 hex digits) over the source of the ``companion``, ``sitl`` and ``harness``
-    packages (every ``*.py``, by relative path): equal fingerprints = the same landing code."""
-    import hashlib
-
+    """SHA-256 (first 16 hex digits) over the source of the packages that fly a campaign run
+    (``companion``, ``mavcommon``, ``sitl``, ``harness``): equal fingerprints = the same landing code."""
     import companion
     import harness
+    import mavcommon
     import sitl
-    h = hashlib.sha256()
-    for pkg in (companion, sitl, harness):
-        root = Path(pkg.__file__).resolve().parent
-        for f in sorted(root.rglob("*.py")):
-            h.update(str(f.relative_to(root.parent)).encode())
-            h.update(b"\0")
-            h.update(f.read_bytes())
-    return h.hexdigest()[:16]
+    from companion.recording.provenance import code_digest
+    return code_digest(*(Path(p.__file__).parent for p in (companion, mavcommon, sitl, harness)))[:16]
 
 
 def code_changed_since(envelope: Envelope) -> str | None:
