@@ -6,8 +6,9 @@
 - ``mavcommon`` (what both ends speak) imports none of the three;
 - no import cycle among the modules of these packages.
 
-Every import counts: module level, inside functions or ``if TYPE_CHECKING``, and relative ones
-(resolved to absolute names). ``from pkg import name`` counts as an import of ``pkg.name`` when that
+Every import counts for the rooms: module level, inside functions or ``if TYPE_CHECKING``, and
+relative ones (resolved to absolute names). The cycle check leaves out the ``if TYPE_CHECKING``
+ones: they name a type for annotations and never run (a mixin naming the class it is mixed into). ``from pkg import name`` counts as an import of ``pkg.name`` when that
 is a module, else of ``pkg``.
 
 Cycle check: modules are the nodes, every import above an edge. A package's ``__init__`` is a node
@@ -54,12 +55,29 @@ def _is_package(path: Path) -> bool:
     return path.name == "__init__.py"
 
 
-def imported_names(module: str, path: Path, known: Mapping[str, Path]) -> Iterator[tuple[str, int]]:
-    """``(absolute module name, line)`` of every import in the file, at any nesting depth."""
+def _type_checking_only(tree: ast.AST) -> set[int]:
+    """ids of the import nodes under an ``if TYPE_CHECKING:`` (or ``typing.TYPE_CHECKING``) body."""
+    out: set[int] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and (
+                (isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING")
+                or (isinstance(node.test, ast.Attribute) and node.test.attr == "TYPE_CHECKING")):
+            for stmt in node.body:
+                out.update(id(n) for n in ast.walk(stmt) if isinstance(n, (ast.Import, ast.ImportFrom)))
+    return out
+
+
+def imported_names(module: str, path: Path, known: Mapping[str, Path],
+                   runtime_only: bool = False) -> Iterator[tuple[str, int]]:
+    """``(absolute module name, line)`` of every import in the file, at any nesting depth
+    (``runtime_only``: without those under ``if TYPE_CHECKING``)."""
     tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    skip = _type_checking_only(tree) if runtime_only else set()
     # the package a relative import is relative to
     package = module if _is_package(path) else module.rpartition(".")[0]
     for node in ast.walk(tree):
+        if id(node) in skip:
+            continue
         if isinstance(node, ast.Import):
             for alias in node.names:
                 yield alias.name, node.lineno
@@ -76,14 +94,15 @@ def imported_names(module: str, path: Path, known: Mapping[str, Path]) -> Iterat
                 yield (sub if sub in known else base), node.lineno
 
 
-def import_graph(root: Path = ROOT) -> tuple[dict[str, set[str]], list[tuple[str, str, int]]]:
+def import_graph(root: Path = ROOT, runtime_only: bool = False
+                 ) -> tuple[dict[str, set[str]], list[tuple[str, str, int]]]:
     """Edges between the modules found and every import as ``(importer, imported, line)``,
-    including imports of outside modules."""
+    including imports of outside modules (``runtime_only``: not the ``if TYPE_CHECKING`` ones)."""
     known = module_files(root)
     graph: dict[str, set[str]] = {m: set() for m in known}
     imports: list[tuple[str, str, int]] = []
     for mod, path in known.items():
-        for name, line in imported_names(mod, path, known):
+        for name, line in imported_names(mod, path, known, runtime_only):
             imports.append((mod, name, line))
             target = name
             while target and target not in known:   # a name inside a module: the module itself
@@ -189,7 +208,7 @@ def test_package_imports_stay_in_their_rooms(package: str):
 
 
 def test_no_import_cycle():
-    graph, _ = import_graph()
+    graph, _ = import_graph(runtime_only=True)
     cycles = all_cycles(graph)
     assert not cycles, "import cycles:\n" + "\n".join(" -> ".join(c) for c in cycles)
 
@@ -215,3 +234,8 @@ def test_checker_sees_function_level_relative_and_cyclic_imports(tmp_path: Path)
     (pkg / "sub" / "b.py").write_text("import companion.d\n")   # b -> d -> sub -> c -> b
     assert all_cycles(import_graph(tmp_path)[0]) == [
         ["companion.d", "companion.sub", "companion.sub.c", "companion.sub.b", "companion.d"]]
+    # a back edge only for annotations: a room violation still, but no runtime cycle
+    (pkg / "sub" / "b.py").write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
+                                      "    import companion.d\n    import sitl.plant\n")
+    assert all_cycles(import_graph(tmp_path, runtime_only=True)[0]) == []
+    assert ("companion.sub.b", "sitl.plant", 4) in import_graph(tmp_path)[1]
