@@ -270,6 +270,7 @@ def test_sim_time_limit_and_errors_are_recorded(cfg):
 
 
 # ----------------------------------------------------------------------------- campaigns (Dask)
+@pytest.mark.slow   # several landings on a Dask cluster
 def test_tiny_campaign_writes_csv_summary_plots_and_json(tmp_path, capsys):
     pytest.importorskip("distributed")
     from harness.campaign import main_campaign
@@ -309,6 +310,7 @@ def test_tiny_campaign_writes_csv_summary_plots_and_json(tmp_path, capsys):
     assert [k for k in shared if not _csv_eq(rows[2][k], replayed[k])] == []
 
 
+@pytest.mark.slow   # several landings on a Dask cluster
 def test_sweep_runs_the_same_seeds_per_value(tmp_path, capsys):
     pytest.importorskip("distributed")
     from harness.campaign import main_campaign
@@ -342,6 +344,7 @@ def test_campaign_usage_errors_exit_2(tmp_path, capsys):
     assert "mass_factor" in capsys.readouterr().err
 
 
+@pytest.mark.slow   # several landings on a Dask cluster
 def test_worker_process_death_loses_only_its_run_and_is_retried(tmp_path, cfg):
     pytest.importorskip("distributed")
     from harness.campaign.engine import ClusterSpec, open_client, run_tasks
