@@ -12,7 +12,7 @@ from numpy.testing import assert_allclose
 
 from ctrl_helpers import DT
 from companion.controller import lqt
-from companion.controller import pipeline
+from companion.controller import planner
 from companion.controller.config import default_config, paper_vehicle
 from companion.controller.lateral import discretise_coupled
 from companion.controller.lqt import stationary_disturbance_law, sweep_ltv, sweep_ltv_batch
@@ -145,7 +145,7 @@ def _plan(monkeypatch: pytest.MonkeyPatch, *, oracle: bool, calls: list | None =
             return fn(*a, **kw, **{flag: oracle})
         return run
 
-    monkeypatch.setattr(pipeline, "sweep_ltv", wrap("ltv"))
+    monkeypatch.setattr(planner, "sweep_ltv", wrap("ltv"))
     monkeypatch.setattr(lqt, "sweep_ltv_batch", wrap("batch"))     # axis_laws imports it when called
     cfg = default_config(paper_vehicle())
     assert cfg.lateral_enabled and cfg.lateral.height_q_rate > 0.0
