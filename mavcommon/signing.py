@@ -390,7 +390,7 @@ def signing_from_file(path: str | os.PathLike[str], *, require: bool = True, lin
 
 def apply_lockstep_signing(run, key: SigningKey, *, require: bool = True, link_id: int = 0,
                            sim_require: bool | None = None) -> None:
-    """Sign both ends of a lockstep run (``companion.demo.LockstepRun`` or any object with ``.sim``
+    """Sign both ends of a lockstep run (``harness.lockstep.LockstepRun`` or any object with ``.sim``
     (a ``sitl.sim.Simulation``) and ``.link`` (a ``PymavlinkLink``) and ``.clock``) before it runs.
 
     Both ends take their timestamps from simulated time (the SITL's SYSTEM_TIME epoch plus the

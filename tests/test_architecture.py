@@ -14,8 +14,7 @@ is a module, else of ``pkg``.
 Cycle check: modules are the nodes, every import above an edge. A package's ``__init__`` is a node
 too, with edges to the submodules it imports: ``from pkg import name`` runs ``pkg/__init__.py``, so a
 module that takes a re-exported name from a package facade depends on everything the facade
-imports (that is how ``companion.cli -> companion.campaign -> companion.campaign.cli ->
-companion.cli`` closes). No edge is left out.
+imports. No edge is left out.
 """
 
 from __future__ import annotations
