@@ -17,6 +17,7 @@ from typing import Any
 
 from companion.errors import ConfigError
 from companion.estimation.estimator import EstimatorConfig
+from companion.touchdown import TouchdownConfig
 
 
 def _check_range(section: str, obj: object, name: str, lo: float, hi: float,
@@ -92,9 +93,9 @@ class MissionConfig:
     max_start_tilt_deg: float = 10.0
     cut_thrust: float = 0.05                   # after touchdown (<= MPC_MANTHR_MIN + 0.01 for PX4's land detector)
     touchdown_hold_s: float = 0.05             # gear down: ramp to cut_thrust over this time (longer: it bounces and slides)
-    touchdown_timeout_hold_s: float = 0.5      # no contact seen by tf + touchdown_timeout_s: the slower ramp
-    touchdown_detect_m: float = 0.004          # from tf on: touchdown once height <= touchdown height + this
-    touchdown_timeout_s: float = 0.5           # ... or this long after tf, whichever comes first
+    touchdown_timeout_hold_s: float = 0.5      # contact sensed after the planned touchdown came by timeout: the slower ramp
+    touchdown_detect_m: float = 0.004          # from tf on: planned touchdown reached once height <= touchdown height + this
+    touchdown_timeout_s: float = 0.5           # ... or this long after tf; then sink until contact is sensed ([touchdown])
     disarm_timeout_s: float = 6.0              # wait this long for PX4's auto-disarm, then disarm explicitly
     takeoff_height_m: float = 1.5              # full mission: AUTO_TAKEOFF to this height above the take-off point
     landing_point_ne_m: tuple[float, float] | None = None   # PX4 local NED; None: where the takeover happens
@@ -176,6 +177,7 @@ class AppConfig:
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     gear: GearConfig = field(default_factory=GearConfig)
+    touchdown: TouchdownConfig = field(default_factory=TouchdownConfig)
     controller: Any = field(default_factory=_controller_default)
 
     def __post_init__(self) -> None:

@@ -4,6 +4,13 @@ Everything that changes its state is one of three calls — :meth:`FlightCore.on
 :meth:`FlightCore.command`, :meth:`FlightCore.tick` — each given the time it happens at. The
 recorder logs every call, so ``companion replay`` re-drives a fresh core with the same calls and
 gets the same setpoints (bit-identical in lockstep runs).
+
+Touchdown: the thrust is cut only once the contact detector (:mod:`companion.touchdown`) senses the
+ground. From the planned touchdown on (tf and the touchdown height reached, or tf +
+``mission.touchdown_timeout_s``) the vehicle keeps sinking at the plan's final sink rate (within
+``touchdown.min_sink_m_s .. max_sink_m_s``) through the controller's own height loop, its height
+reference moving down with that rate; no contact within :func:`~companion.touchdown.no_contact_bound_s`
+aborts (the mission hands the vehicle to PX4), never a cut in the air.
 """
 
 from __future__ import annotations
@@ -16,9 +23,14 @@ from dataclasses import dataclass
 from typing import Any
 
 from companion.config import AppConfig
+from companion import touchdown as td
 from companion.estimation.estimator import Estimator, EstimatorConfig
 from companion.link.base import Sample
 from companion.types import AttitudeSample, RateThrustSetpoint, StateEstimate
+
+
+#: the plan's final sink rate is the mean slope of its height reference over this long before tf
+PLAN_SINK_WINDOW_S = 0.1
 
 
 class Phase(enum.Enum):
@@ -38,11 +50,16 @@ class TickResult:
     estimate: StateEstimate | None
     raw_diag: Any = None          # the controller's Diagnostics (or a small dict)
     fault: str | None = None
+    touchdown: dict[str, float] | None = None   # the contact detector's decision, once armed
 
     @functools.cached_property
     def diag(self) -> dict[str, float]:
-        """Flat name -> number view of every controller internal (built only when asked)."""
-        return _diag_dict(self.raw_diag) if self.raw_diag is not None else {}
+        """Flat name -> number view of every controller internal and the touchdown detector's
+        decision (built only when asked)."""
+        d = _diag_dict(self.raw_diag) if self.raw_diag is not None else {}
+        if self.touchdown:
+            d = {**d, **self.touchdown}
+        return d
 
 
 class FlightCore:
@@ -68,6 +85,17 @@ class FlightCore:
         self.cut_start_s: float | None = None
         self.cut_from_thrust = 0.0
         self.cut_hold_s = cfg.mission.touchdown_hold_s
+        # touchdown: detector memory, the sink hold from the planned touchdown on, measured hover
+        self.td_state = td.TouchdownState()
+        self.td_diag: dict[str, float] | None = None
+        self.sink_start_s: float | None = None
+        self.sink_h0_m = 0.0
+        self.sink_m_s = 0.0
+        self.sink_bound_s = math.inf
+        self.sink_by_timeout = False
+        self._plan_sink = math.nan
+        self._prev_ref: tuple[float, float] | None = None
+        self.hover_thrust_meas: float | None = None
         self.last_att_rx_ns: int | None = None
         self.last_setpoint: RateThrustSetpoint | None = None
         self.fault: str | None = None
@@ -123,6 +151,7 @@ class FlightCore:
             est = self.estimator.estimate()
             if est is not None and est.valid and est.is_finite() and hasattr(self.controller, "rewarm"):
                 self.controller.rewarm(est)
+            self.hover_thrust_meas = None     # measure the hover thrust as flown in OFFBOARD only
         elif name == "abort":
             self.fault = self.fault or str(args.get("reason", "abort"))
             self.phase = Phase.ABORTED
@@ -176,17 +205,12 @@ class FlightCore:
             self.fault = fault
             self.phase = Phase.ABORTED
             return TickResult(None, self.phase, est, None, fault)
-        if self.phase == Phase.LANDING and self.tf_s is not None and t_s >= self.tf_s:
-            m = self.cfg.mission
-            down = est.height_m - self.controller.touchdown_height_m <= m.touchdown_detect_m
-            if down or t_s >= self.tf_s + m.touchdown_timeout_s:
-                # touchdown: at or after tf, once the gear is down (or the wait is over), cut thrust
-                # so PX4's land detector fires (thrust <= MPC_MANTHR_MIN + 0.01); quickly when the
-                # gear is down (a slow ramp lifts the vehicle off again: it bounces and slides)
-                self.phase = Phase.CUT
-                self.cut_start_s = t_s
-                self.cut_hold_s = m.touchdown_hold_s if down else m.touchdown_timeout_hold_s
-                self.cut_from_thrust = self.last_setpoint.thrust_norm if self.last_setpoint else 0.0
+        if self.phase == Phase.LANDING and self.tf_s is not None:
+            fault = self._touchdown(est, t_s)
+            if fault is not None:
+                self.fault = fault
+                self.phase = Phase.ABORTED
+                return TickResult(None, self.phase, est, None, fault, self.td_diag)
         if self.phase == Phase.CUT:
             assert self.cut_start_s is not None
             hold = self.cut_hold_s
@@ -195,21 +219,123 @@ class FlightCore:
             sp = RateThrustSetpoint(0.0, 0.0, 0.0, min(thrust, self.cut_from_thrust) if a < 1 else
                                     self.cfg.mission.cut_thrust)
             self.last_setpoint = sp
-            return TickResult(sp, self.phase, est, {"cut_fraction": a})
+            return TickResult(sp, self.phase, est, {"cut_fraction": a}, None, self.td_diag)
         sp, diag = self.controller.step(est, t_s)
+        est_c = est
+        if self.sink_start_s is not None:
+            sp, est_c = self._sink_hold(est, t_s, sp)
         if not sp.is_finite():
             self.fault = "controller produced a non-finite setpoint"
             self.phase = Phase.ABORTED
             return TickResult(None, self.phase, est, None, self.fault)
         self.last_setpoint = sp
+        if self.phase == Phase.HOLD:
+            self._measure_hover(est, sp)
+        elif (self.phase == Phase.LANDING and self.tf_s is not None
+              and t_s < self.tf_s - 2e-9 * self.cfg.loop.period_ns):   # the last ticks jump to the end value
+            self._track_plan_sink(t_s, diag.y_ref[0])
         if self.phase in (Phase.HOLD, Phase.LANDING):
             # also while hovering before t0: a hover that is already diving must not start a landing
-            err = self._tracking_fault(est, diag.y_ref)
+            err = self._tracking_fault(est_c, diag.y_ref)
             if err is not None:
                 self.fault = err
                 self.phase = Phase.ABORTED
-                return TickResult(None, self.phase, est, diag, err)
-        return TickResult(sp, self.phase, est, diag)
+                return TickResult(None, self.phase, est, diag, err, self.td_diag)
+        return TickResult(sp, self.phase, est, diag, None, self.td_diag)
+
+    # --------------------------------------------------------------- touchdown
+    def _touchdown(self, est: StateEstimate, t_s: float) -> str | None:
+        """Planned touchdown -> sink hold; detector step; contact -> CUT; no contact in time -> fault."""
+        m, tcfg = self.cfg.mission, self.cfg.touchdown
+        assert self.tf_s is not None
+        h_td = self.controller.touchdown_height_m
+        above = est.height_m - h_td
+        if self.sink_start_s is None and t_s >= self.tf_s:
+            by_timeout = t_s >= self.tf_s + m.touchdown_timeout_s
+            if above <= m.touchdown_detect_m or by_timeout:
+                self.sink_start_s, self.sink_h0_m = t_s, est.height_m
+                self.sink_m_s = td.sink_speed(tcfg, self._plan_sink)
+                self.sink_bound_s = td.no_contact_bound_s(tcfg, self.sink_m_s,
+                                                          self.cfg.controller.vehicle.mass_kg)
+                self.sink_by_timeout = by_timeout
+        armed = self.sink_start_s is not None or t_s >= self.tf_s or above <= tcfg.arm_height_m
+        if not armed:
+            return None
+        dec = td.step(tcfg, self.td_state, self._touchdown_input(est, t_s))
+        self.td_state = dec.state
+        sink = self.sink_start_s is not None
+        self.td_diag = {**dec.diag(), "td_sink_hold": float(sink), "td_sink_m_s": self.sink_m_s,
+                        "td_sink_elapsed_s": t_s - self.sink_start_s if sink else 0.0,
+                        "td_bound_s": self.sink_bound_s}
+        if dec.state.contact:
+            # contact sensed: cut thrust so PX4's land detector fires (thrust <= MPC_MANTHR_MIN +
+            # 0.01); quickly (a slow ramp lifts the vehicle off again: it bounces and slides)
+            self.phase = Phase.CUT
+            self.cut_start_s = t_s
+            self.cut_hold_s = m.touchdown_timeout_hold_s if self.sink_by_timeout else m.touchdown_hold_s
+            self.cut_from_thrust = self.last_setpoint.thrust_norm if self.last_setpoint else 0.0
+            return None
+        if sink and t_s - self.sink_start_s > self.sink_bound_s:
+            assert self.sink_start_s is not None
+            return (f"no touchdown contact sensed {t_s - self.sink_start_s:.2f} s after the planned "
+                    f"touchdown (sinking {self.sink_m_s:.2f} m/s, bound {self.sink_bound_s:.2f} s): "
+                    f"height estimate {est.height_m:.3f} m vs touchdown height {h_td:.3f} m")
+        return None
+
+    def _sink_hold(self, est: StateEstimate, t_s: float,
+                   sp: RateThrustSetpoint) -> tuple[RateThrustSetpoint, StateEstimate]:
+        """Thrust that holds a slow sink: PD on a height reference falling at ``sink_m_s`` from the
+        planned touchdown, around the hover thrust as flown (the controller's rates kept). On the
+        ground the falling reference pushes the thrust below hover: evidence (a) of the detector.
+        Returns the setpoint and the estimate as the tracking check sees it (height relative to
+        the sink reference, offset to the touchdown height the controller's reference ends at)."""
+        assert self.sink_start_s is not None
+        tcfg = self.cfg.touchdown
+        dt = t_s - self.sink_start_s
+        h_ref = self.sink_h0_m - self.sink_m_s * dt
+        w = tcfg.sink_hold_bandwidth_rad_s
+        acc = w * w * (h_ref - est.height_m) + 2.0 * w * (-self.sink_m_s - est.vz_up_m_s)
+        tilt_cos = max(0.5, math.cos(est.roll_rad) * math.cos(est.pitch_rad))
+        hover = self.hover_thrust_meas or self.cfg.controller.vehicle.hover_thrust_norm
+        thrust = hover * (1.0 + acc / td.GRAVITY_M_S2) / tilt_cos
+        thrust = min(1.0, max(self.cfg.mission.cut_thrust, thrust))
+        sp = RateThrustSetpoint(sp.roll_rate_rad_s, sp.pitch_rate_rad_s, sp.yaw_rate_rad_s, thrust)
+        est_c = dataclasses.replace(est, height_m=self.controller.touchdown_height_m + est.height_m - h_ref)
+        return sp, est_c
+
+    def max_contact_wait_s(self) -> float:
+        """Longest possible wait for contact after the planned touchdown (slowest sink)."""
+        tcfg = self.cfg.touchdown
+        return td.no_contact_bound_s(tcfg, tcfg.min_sink_m_s, self.cfg.controller.vehicle.mass_kg)
+
+    def _touchdown_input(self, est: StateEstimate, t_s: float) -> td.TouchdownInput:
+        e = self.estimator
+        tilt_cos = math.cos(est.roll_rad) * math.cos(est.pitch_rad)
+        hover = self.hover_thrust_meas or self.cfg.controller.vehicle.hover_thrust_norm
+        thrust = self.last_setpoint.thrust_norm if self.last_setpoint is not None else math.nan
+        return td.TouchdownInput(
+            t_s=t_s, vz_up_m_s=est.vz_up_m_s,
+            range_rate_m_s=e.range_rate(self.cfg.touchdown.range_rate_window_s),
+            acc_up_m_s2=e.acc_up if e.acc_up is not None else math.nan,
+            thrust_ratio=thrust * tilt_cos / hover, landed_state=e.landed_state)
+
+    def _measure_hover(self, est: StateEstimate, sp: RateThrustSetpoint) -> None:
+        """Hover thrust as flown (tilt-corrected commanded thrust, low-passed over ~1 s of HOLD)."""
+        t = sp.thrust_norm * math.cos(est.roll_rad) * math.cos(est.pitch_rad)
+        h = self.hover_thrust_meas
+        a = self.cfg.loop.period_ns * 1e-9
+        self.hover_thrust_meas = t if h is None else h + min(1.0, a) * (t - h)
+
+    def _track_plan_sink(self, t_s: float, ref_h: float) -> None:
+        """The plan's final sink rate (m/s, down positive): mean slope of the height reference over
+        the last ``PLAN_SINK_WINDOW_S`` before tf (one tick's difference is quantised)."""
+        assert self.tf_s is not None
+        if not math.isfinite(ref_h) or t_s < self.tf_s - PLAN_SINK_WINDOW_S:
+            return
+        if self._prev_ref is None:
+            self._prev_ref = (t_s, ref_h)
+        elif t_s > self._prev_ref[0]:
+            self._plan_sink = -(ref_h - self._prev_ref[1]) / (t_s - self._prev_ref[0])
 
     def _check(self, est: StateEstimate, t_ns: int) -> str | None:
         if est is not self._checked_est:     # the estimator hands out the same object until a sample lands

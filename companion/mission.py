@@ -122,8 +122,8 @@ class Mission:
         self.rec.log("/mission/state", self.clock.now_ns(), {"state": state, **info})
 
     def _on_sample(self, sample: Any, t_ns: int) -> None:
-        if isinstance(sample, VehicleStatus):
-            return
+        if isinstance(sample, VehicleStatus) and sample.landed_state == self.core.estimator.landed_state:
+            return       # the core reads only landed_state (touchdown evidence): changes only
         if self._recording:
             self.rec.log("/core/sample", t_ns, sample_fields(sample))
         self.core.on_sample(sample, t_ns)
@@ -316,10 +316,11 @@ class Mission:
         self._set_state("landing", t0_s=self.core.t0_s, tf_s=self.core.tf_s)
         if self.core.phase is Phase.ABORTED:
             raise FailsafeError(self.core.fault or "landing plan failed")
+        # the core aborts itself when no contact is sensed within its bound (a loop fault here)
         await self._wait_for(lambda: self.core.phase is Phase.CUT,
-                             cfg.mission.landing_duration_s + cfg.mission.touchdown_timeout_s + 1.0,
-                             "touchdown", poll_s=0.01)
-        self._set_state("touchdown")
+                             cfg.mission.landing_duration_s + cfg.mission.touchdown_timeout_s
+                             + self.core.max_contact_wait_s() + 1.0, "touchdown", poll_s=0.01)
+        self._set_state("touchdown", contact=self.core.td_state.reason)
         await self._wait_disarm()
         self._set_state("disarmed")
 

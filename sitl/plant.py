@@ -116,6 +116,7 @@ class PlantConfig:
     range_min_m: float = 0.05  # m, rangefinder minimum range (NaN below)
     range_max_m: float = 8.0  # m, rangefinder maximum range (NaN above)
     sensor_latency_s: float = 0.0  # s, age of the truth sense() reports
+    range_offset_m: float = 0.0  # m, rangefinder calibration error added to every reading (before the limits)
     ground_effect: bool = True
     ground_effect_max: float = 1.25  # -, cap of the ground-effect thrust factor
     friction_mu: float = 0.6  # -, Coulomb friction coefficient
@@ -743,5 +744,5 @@ class Plant:
         on = pn + r11 * bx + r12 * by + r13 * bz
         oe = pe + r21 * bx + r22 * by + r23 * bz
         od = pd + r31 * bx + r32 * by + r33 * bz
-        rng_true = self.world._raycast(on, oe, od, r13, r23, r33)
+        rng_true = self.world._raycast(on, oe, od, r13, r23, r33) + self.cfg.range_offset_m
         return self._sensors.values(snap, rng_true, r)

@@ -22,17 +22,22 @@ samples it runs as a constant-velocity filter with a larger process noise.
 Rejection rules (counted per reason in :attr:`Estimator.rejected`, never propagated): a sample with
 a non-finite field, a sample whose PX4 timestamp is not newer than the last accepted one of its
 kind (duplicate or late/out of order), a rangefinder sample out of its [min, max] range.
+
+Touchdown evidence kept alongside (read by the contact detector, :mod:`companion.touchdown`):
+PX4's ``landed_state`` from EXTENDED_SYS_STATE (via :class:`~companion.types.VehicleStatus`), the
+rangefinder's range rate over a window (:meth:`Estimator.range_rate`) and the IMU's vertical
+acceleration (``acc_up``).
 """
 
 from __future__ import annotations
 
 import math
 import operator
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
 from companion.types import (AttitudeSample, DistanceSample, ImuSample, LocalPositionSample,
-                             StateEstimate)
+                             StateEstimate, VehicleStatus)
 
 
 def slope_normal_ned(slope_roll_rad: float, slope_pitch_rad: float) -> tuple[float, float, float]:
@@ -108,6 +113,8 @@ class Estimator:
     kf_p: tuple[float, float, float] = (1.0, 0.0, 1.0)
     kf_t: float | None = None
     acc_up: float | None = None
+    landed_state: int = 0             # MAV_LANDED_STATE from the newest VehicleStatus (0: unknown)
+    _rng_hist: deque = field(default_factory=lambda: deque(maxlen=64))   # (t_boot_s, distance_m)
     _est_key: tuple = ()
     _est: StateEstimate | None = None
 
@@ -153,6 +160,7 @@ class Estimator:
                 return self._reject("range_not_newer")
             prev_t = self.rng.t_boot_s if self.rng is not None else None
             self.rng = s
+            self._rng_hist.append((s.t_boot_s, s.distance_m))
             self._fuse_range(s, prev_t)
         elif isinstance(s, ImuSample):
             a, g = s.acc_frd_m_s2, s.gyro_frd_rad_s
@@ -163,6 +171,8 @@ class Estimator:
                 return self._reject("imu_not_newer")
             self.imu = s
             self._imu_accel(s)
+        elif isinstance(s, VehicleStatus):
+            self.landed_state = int(s.landed_state)
         else:
             return False
         self.accepted[type(s).__name__] += 1
@@ -238,6 +248,18 @@ class Estimator:
         self.kf_p = (p11, p12, p22)
 
     # ----------------------------------------------------------------- outputs
+    def range_rate(self, window_s: float) -> float:
+        """Range rate (m/s, positive = range growing) from the newest accepted rangefinder sample
+        and the newest one at least ``window_s`` older; NaN without such a pair."""
+        hist = self._rng_hist
+        if len(hist) < 2:
+            return math.nan
+        t1, d1 = hist[-1]
+        for t0, d0 in reversed(hist):
+            if t1 - t0 >= window_s:
+                return (d1 - d0) / (t1 - t0)
+        return math.nan
+
     def ready(self) -> bool:
         return (self.att is not None and self.pos is not None and self.plane_c is not None
                 and math.isfinite(self.kf_h))

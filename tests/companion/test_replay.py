@@ -24,7 +24,8 @@ from companion.errors import CompanionError, ConfigError
 from companion.recording.mcap_recorder import McapRecorder
 from companion.recording.replay import (CALL_COMMAND, CALL_SAMPLE, CALL_TICK, ReplayError,
                                         main_replay, read_log, replay)
-from companion.types import AttitudeSample, DistanceSample, LocalPositionSample, RateThrustSetpoint
+from companion.types import (AttitudeSample, DistanceSample, LocalPositionSample, RateThrustSetpoint,
+                             VehicleStatus)
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -173,6 +174,9 @@ def synthetic_flight(path: Path, *, hold_s: float = 2.0, landing_s: float = 4.0,
                 samples.append(LocalPositionSample(tb, p, (0.0, 0.0, 0.01 * rng.standard_normal())))
             if k % 5 == 0:
                 samples.append(DistanceSample(tb, d if k % 50 else math.nan, 0.02, math.inf))
+            if k % 50 == 0:
+                # EXTENDED_SYS_STATE: PX4's land detector says ON_GROUND once the gear is down
+                samples.append(VehicleStatus(t_ns, True, 0x00060000, 4, 1 if s >= 1.0 else 2))
             for smp in samples:
                 raw = bytes(rng.integers(0, 256, 30, dtype=np.uint8))
                 rec.log_mavlink("in", type(smp).__name__.upper(), {"time_boot_ms": int(tb * 1e3),

@@ -1,0 +1,192 @@
+"""Touchdown contact detector: declares ground contact from physical evidence only; pure, no I/O.
+
+The thrust is cut only once contact is *sensed*; a height estimate reaching the planned touchdown
+height is not evidence (a gear height typed wrong, a rangefinder offset or a soft surface move the
+real ground by centimetres). Evidence, each tick, from what PX4 sends:
+
+(a) supported: the commanded collective thrust is below hover by at least ``thrust_margin``
+    (``T cos(tilt) / T_hover <= 1 - thrust_margin``) and yet the IMU's vertical acceleration
+    (HIGHRES_IMU specific force rotated by ATTITUDE, plus g) is not negative: in the air that thrust
+    accelerates the vehicle down at >= ``(thrust_margin - hover_uncertainty) g`` (the hover thrust
+    known to ``hover_uncertainty``, as a fraction); on the ground the normal force cancels it. The
+    threshold sits half way: ``acc_up >= -a_support``, ``a_support = (thrust_margin -
+    hover_uncertainty) g / 2`` (0.49 m/s^2 with 0.2 / 0.1), ~10 sigma of the 0.05 m/s^2 IMU noise.
+(b) stopped: the EKF vertical velocity (LOCAL_POSITION_NED through the height filter) and the
+    rangefinder's range rate are both ~0: ``|vz| <= still_speed_m_s`` (0.05 m/s: >= 3 sigma of the
+    filtered velocity noise, 0.01-0.015 m/s, and half the slowest sink ``min_sink_m_s`` held before
+    contact), ``|range rate| <= 3 sqrt(2) sigma_range / window`` (``range_rate_max_m_s``).
+    (a) and (b) together, held for ``confirm_s``, declare contact.
+(c) PX4's ``landed_state`` (EXTENDED_SYS_STATE) ON_GROUND: PX4's own land detector, with its own
+    hysteresis; contact at once.
+(d) leg switches, where a vehicle has them (``leg_contact``): contact at once.
+
+Worst-case detection delay after first contact, sinking at ``v <= max_sink_m_s``:
+``t_stop + t_push + confirm_s``. ``t_stop`` = the gear stopping the vehicle, ~4/omega critically
+damped, worst with one foot against the whole mass: ``omega = sqrt(k / m)`` (stiffness ``k`` per
+foot; 1.6 kg: 50 ms at 1e4 N/m, 160 ms at the 1e3 N/m ``contact_stiffness_n_m`` assumed); ``t_push`` = the height loop bringing the thrust
+``thrust_margin`` below hover once the vehicle stopped while its reference keeps sinking (the sink
+hold, a PD of bandwidth ``w``: at once ``2 w v / g`` below hover from the damping, then ``w^2 v / g``
+more per second; with w = 6 rad/s and v = 0.1 m/s: 0.12 at once, 0.2 after 0.03 s; ``push_time_s``
+0.15 s leaves margin for the thrust path's lag);
+``confirm_s`` spans 3 IMU samples at 50 Hz (0.06 s). :func:`worst_case_delay_s` evaluates it.
+
+No contact: from the moment the planned touchdown is reached, the vehicle keeps sinking at
+``v_sink >= min_sink_m_s``; the ground is at most ``height_uncertainty_m`` below the expected
+touchdown (gear height, rangefinder offset, slope plane), so contact must come within
+``height_uncertainty_m / v_sink + worst_case_delay_s`` (:func:`no_contact_bound_s`); past that the
+mission stops and hands the vehicle to PX4 instead of cutting the thrust in the air.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from companion.errors import ConfigError
+
+GRAVITY_M_S2 = 9.80665
+MAV_LANDED_STATE_ON_GROUND = 1
+
+
+@dataclass(frozen=True)
+class TouchdownConfig:
+    """Thresholds of the contact detector and the sink hold (units in the names; see the module doc)."""
+
+    thrust_margin: float = 0.2             # -, thrust below hover (fraction) that counts as pushing down
+    hover_uncertainty: float = 0.1         # -, fractional error of the hover thrust the controller knows
+    still_speed_m_s: float = 0.05          # m/s, |EKF vertical speed| below this = stopped
+    range_std_m: float = 0.005             # m, rangefinder noise (sets range_rate_max_m_s)
+    range_rate_window_s: float = 0.2       # s, baseline of the rangefinder range rate
+    confirm_s: float = 0.06                # s, (a)+(b) held this long = contact (3 IMU samples at 50 Hz)
+    arm_height_m: float = 0.1              # m, detector armed within this of the touchdown height (or from tf)
+    min_sink_m_s: float = 0.1              # m/s, slowest sink held until contact (> 2 still_speed_m_s)
+    max_sink_m_s: float = 0.3              # m/s, fastest sink held until contact
+    height_uncertainty_m: float = 0.2      # m, the ground may be this far below the expected touchdown
+    contact_stiffness_n_m: float = 1.0e3   # N/m, softest surface per foot assumed for the delay bound
+    push_time_s: float = 0.15              # s, height loop: stopped -> thrust thrust_margin below hover
+    sink_hold_bandwidth_rad_s: float = 6.0  # rad/s, PD of the sink hold (critically damped; push_time_s follows)
+    use_landed_state: bool = True          # PX4's EXTENDED_SYS_STATE ON_GROUND counts as contact
+
+    def __post_init__(self) -> None:
+        def rng(name: str, lo: float, hi: float) -> None:
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and lo < v <= hi):
+                raise ConfigError(f"touchdown.{name} = {v!r}: allowed range ({lo}, {hi}]")
+        rng("thrust_margin", 0.0, 0.9)
+        rng("hover_uncertainty", -1e-12, 0.9)
+        rng("still_speed_m_s", 0.0, 1.0)
+        rng("range_std_m", 0.0, 0.5)
+        rng("range_rate_window_s", 0.0, 2.0)
+        rng("confirm_s", 0.0, 2.0)
+        rng("arm_height_m", 0.0, 2.0)
+        rng("min_sink_m_s", 0.0, 0.3)
+        rng("max_sink_m_s", 0.0, 0.3)
+        rng("height_uncertainty_m", 0.0, 2.0)
+        rng("contact_stiffness_n_m", 0.0, 1e7)
+        rng("push_time_s", 0.0, 2.0)
+        rng("sink_hold_bandwidth_rad_s", 0.5, 30.0)
+        if self.hover_uncertainty >= self.thrust_margin:
+            raise ConfigError(f"touchdown.hover_uncertainty = {self.hover_uncertainty!r} must be < "
+                              f"touchdown.thrust_margin = {self.thrust_margin!r} (else thrust below hover "
+                              "may still hold the vehicle in the air)")
+        if self.min_sink_m_s < 2.0 * self.still_speed_m_s:
+            raise ConfigError(f"touchdown.min_sink_m_s = {self.min_sink_m_s!r} must be >= 2 x "
+                              f"touchdown.still_speed_m_s = {2.0 * self.still_speed_m_s!r} (a held sink "
+                              "must not look stopped)")
+        if self.max_sink_m_s < self.min_sink_m_s:
+            raise ConfigError("touchdown.max_sink_m_s must be >= touchdown.min_sink_m_s")
+
+    @property
+    def a_support_m_s2(self) -> float:
+        """(a): vertical acceleration above -this while pushing down = supported by the ground."""
+        return 0.5 * (self.thrust_margin - self.hover_uncertainty) * GRAVITY_M_S2
+
+    @property
+    def range_rate_max_m_s(self) -> float:
+        """(b): 3 sigma of a range difference over the window."""
+        return 3.0 * math.sqrt(2.0) * self.range_std_m / self.range_rate_window_s
+
+
+def sink_speed(cfg: TouchdownConfig, plan_final_sink_m_s: float) -> float:
+    """Sink speed held from the planned touchdown until contact: the plan's, within [min, max]."""
+    v = plan_final_sink_m_s if math.isfinite(plan_final_sink_m_s) else cfg.min_sink_m_s
+    return min(cfg.max_sink_m_s, max(cfg.min_sink_m_s, v))
+
+
+def worst_case_delay_s(cfg: TouchdownConfig, mass_kg: float) -> float:
+    """Contact -> detection, worst case: the gear stopping the vehicle (one foot against the whole
+    mass, critically damped: ``4 / sqrt(k / m)``) + the push + the confirmation."""
+    t_stop = 4.0 / math.sqrt(cfg.contact_stiffness_n_m / mass_kg)
+    return t_stop + cfg.push_time_s + cfg.confirm_s
+
+
+def no_contact_bound_s(cfg: TouchdownConfig, v_sink_m_s: float, mass_kg: float) -> float:
+    """Longest wait for contact from the expected touchdown before the mission gives up."""
+    return cfg.height_uncertainty_m / max(v_sink_m_s, 1e-6) + worst_case_delay_s(cfg, mass_kg)
+
+
+@dataclass(frozen=True, slots=True)
+class TouchdownInput:
+    """One tick's evidence (NaN / None = not available)."""
+
+    t_s: float
+    vz_up_m_s: float              # EKF vertical speed through the height filter, up positive
+    range_rate_m_s: float         # rangefinder range rate over the window
+    acc_up_m_s2: float            # IMU vertical acceleration (specific force rotated + g), up positive
+    thrust_ratio: float           # commanded thrust * cos(tilt) / hover thrust
+    landed_state: int = 0         # MAV_LANDED_STATE as PX4 reports it (0: unknown)
+    leg_contact: bool | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class TouchdownState:
+    """Detector memory: when (a)+(b) started holding, and the decision once made."""
+
+    since_s: float = math.nan
+    contact: bool = False
+    reason: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class TouchdownDecision:
+    state: TouchdownState
+    stopped: bool
+    pushed: bool
+    supported: bool
+
+    def diag(self) -> dict[str, float]:
+        """Flat numbers for the /control/diag channel."""
+        s = self.state
+        return {"td_stopped": float(self.stopped), "td_pushed": float(self.pushed),
+                "td_supported": float(self.supported), "td_contact": float(s.contact),
+                "td_since_s": s.since_s,
+                "td_reason": float(_REASON_CODE.get(s.reason, 0))}
+
+
+#: reason -> number for the numeric diag channel (0: none yet)
+_REASON_CODE = {"": 0, "signature": 1, "landed_state": 2, "leg_switch": 3}
+
+
+def step(cfg: TouchdownConfig, state: TouchdownState, x: TouchdownInput) -> TouchdownDecision:
+    """Advance the detector by one tick; contact latches once declared."""
+    vz, rr, acc = x.vz_up_m_s, x.range_rate_m_s, x.acc_up_m_s2
+    stopped = (math.isfinite(vz) and abs(vz) <= cfg.still_speed_m_s
+               and (not math.isfinite(rr) or abs(rr) <= cfg.range_rate_max_m_s))
+    pushed = math.isfinite(x.thrust_ratio) and x.thrust_ratio <= 1.0 - cfg.thrust_margin
+    supported = pushed and math.isfinite(acc) and acc >= -cfg.a_support_m_s2
+    if state.contact:
+        return TouchdownDecision(state, stopped, pushed, supported)
+    reason = ""
+    since = state.since_s
+    if x.leg_contact:
+        reason = "leg_switch"
+    elif cfg.use_landed_state and x.landed_state == MAV_LANDED_STATE_ON_GROUND:
+        reason = "landed_state"
+    elif stopped and supported:
+        if not math.isfinite(since):
+            since = x.t_s
+        if x.t_s - since >= cfg.confirm_s - 1e-9:
+            reason = "signature"
+    else:
+        since = math.nan
+    return TouchdownDecision(TouchdownState(since, bool(reason), reason), stopped, pushed, supported)

@@ -1,0 +1,141 @@
+"""The touchdown contact detector on synthetic signals: sensor noise alone never declares contact,
+a gear meeting the ground is declared within the derived worst-case delay, and the configuration
+is validated with errors that name the key."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion import touchdown as td
+from companion.config import load_config, to_toml
+from companion.errors import ConfigError
+
+CFG = td.TouchdownConfig()
+DT = 0.004          # 250 Hz tick
+MASS = 1.6
+G = td.GRAVITY_M_S2
+
+
+def _run(signal, n_ticks: int, cfg: td.TouchdownConfig = CFG) -> float | None:
+    """Feed ``signal(k, t) -> TouchdownInput`` each tick; the time of the contact decision or None."""
+    st = td.TouchdownState()
+    for k in range(n_ticks):
+        t = k * DT
+        dec = td.step(cfg, st, signal(k, t))
+        st = dec.state
+        if st.contact:
+            return t
+    return None
+
+
+def _noise_in_air(seed: int, hover_error: float):
+    """Flying, the sink hold on: sinking at 0.1 m/s (the slowest held sink) with the thrust just
+    enough for it (thrust ratio = 1 - hover_error: the hover thrust mis-known), or hovering at a
+    thrust below hover as far as the mis-known hover allows. Noise as the SITL's sensors: EKF
+    velocity filtered (0.015 m/s), range 5 mm, IMU 0.05 m/s^2 sampled at 50 Hz."""
+    rng = np.random.default_rng(seed)
+    vz0 = -0.1 if seed % 2 else 0.0
+    d = 1.0
+    hist: list[tuple[float, float]] = []
+
+    def sig(k: int, t: float) -> td.TouchdownInput:
+        nonlocal d
+        d += vz0 * DT
+        if k % 5 == 0:
+            hist.append((t, d + 0.005 * rng.standard_normal()))
+        rr = math.nan
+        for t0, d0 in reversed(hist):
+            if hist[-1][0] - t0 >= CFG.range_rate_window_s:
+                rr = (hist[-1][1] - d0) / (hist[-1][0] - t0)
+                break
+        return td.TouchdownInput(t, vz0 + 0.015 * rng.standard_normal(), -rr,
+                                 0.05 * rng.standard_normal(), 1.0 - hover_error, landed_state=2)
+    return sig
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("hover_error", [0.0, 0.1])
+def test_sensor_noise_alone_never_declares_contact(seed, hover_error):
+    assert _run(_noise_in_air(seed, hover_error), 5000) is None
+
+
+def test_free_fall_thrust_cut_in_the_air_is_not_contact():
+    # thrust far below hover in the air: the IMU sees the vehicle accelerate down (not supported)
+    def sig(k, t):
+        return td.TouchdownInput(t, -G * t * 0.3 if t < 0.01 else 0.0, math.nan, -0.5 * G, 0.5)
+    assert _run(sig, 200) is None
+
+
+def _contact(stiffness_n_m: float, v0: float, seed: int = 0):
+    """A 1.6 kg vehicle sinking at ``v0`` meets a spring-damper ground (critically damped, one foot:
+    the slowest stop); the height loop pushes the thrust down linearly over push_time_s after it
+    stopped. Sensors noisy as above."""
+    rng = np.random.default_rng(seed)
+    k = stiffness_n_m
+    c = 2.0 * math.sqrt(k * MASS)
+    hover = MASS * G
+    state = {"x": 0.0, "v": -v0, "t_stop": None, "acc": 0.0, "acc_s": 0.0}
+
+    def sig(i: int, t: float) -> td.TouchdownInput:
+        x, v = state["x"], state["v"]
+        if state["t_stop"] is None and abs(v) < 0.02:
+            state["t_stop"] = t
+        frac = 0.0 if state["t_stop"] is None else min(1.0, (t - state["t_stop"]) / CFG.push_time_s)
+        ratio = 1.0 - 0.5 * frac                              # thrust pushed to half hover
+        thrust = ratio * hover
+        normal = max(0.0, -k * x - c * v) if x < 0 else 0.0
+        a = (thrust + normal - hover) / MASS
+        state["v"] = v + a * DT
+        state["x"] = x + state["v"] * DT if x + state["v"] * DT < 0 or state["v"] < 0 else 0.0
+        if i % 5 == 0:
+            state["acc_s"] = a + 0.05 * rng.standard_normal()  # 50 Hz IMU, held
+        return td.TouchdownInput(t, state["v"] + 0.015 * rng.standard_normal(), math.nan,
+                                 state["acc_s"], ratio)
+    return sig
+
+
+@pytest.mark.parametrize("stiffness", [1.0e4, 1.0e3])
+@pytest.mark.parametrize("v0", [0.1, 0.3])
+def test_contact_detected_within_the_derived_delay(stiffness, v0):
+    t = _run(_contact(stiffness, v0), 1000)
+    assert t is not None
+    bound = td.worst_case_delay_s(CFG, MASS)
+    assert t <= bound, (t, bound)
+    assert t >= CFG.confirm_s
+
+
+def test_landed_state_and_leg_switch_are_immediate_and_latched():
+    st = td.TouchdownState()
+    base = dict(t_s=0.0, vz_up_m_s=-0.2, range_rate_m_s=math.nan, acc_up_m_s2=0.0, thrust_ratio=1.0)
+    d = td.step(CFG, st, td.TouchdownInput(**base, landed_state=1))
+    assert d.state.contact and d.state.reason == "landed_state"
+    d2 = td.step(CFG, d.state, td.TouchdownInput(**{**base, "t_s": 0.004}, landed_state=2))
+    assert d2.state.contact                     # latched
+    d3 = td.step(CFG, st, td.TouchdownInput(**base, leg_contact=True))
+    assert d3.state.reason == "leg_switch"
+    off = td.TouchdownConfig(use_landed_state=False)
+    assert not td.step(off, st, td.TouchdownInput(**base, landed_state=1)).state.contact
+    assert d.diag()["td_reason"] == 2.0 and d3.diag()["td_contact"] == 1.0
+
+
+def test_derived_thresholds_and_bounds():
+    assert CFG.a_support_m_s2 == pytest.approx(0.05 * G)
+    assert CFG.range_rate_max_m_s == pytest.approx(3 * math.sqrt(2) * 0.005 / 0.2)
+    assert td.sink_speed(CFG, 0.25) == 0.25
+    assert td.sink_speed(CFG, 1.0) == 0.3 and td.sink_speed(CFG, 0.0) == 0.1
+    assert td.sink_speed(CFG, math.nan) == 0.1
+    assert td.no_contact_bound_s(CFG, 0.1, MASS) == pytest.approx(2.0 + td.worst_case_delay_s(CFG, MASS))
+
+
+def test_config_section_printed_and_validated():
+    text = to_toml(load_config())
+    assert "[touchdown]" in text and "thrust_margin = 0.2" in text and "max_sink_m_s = 0.3" in text
+    with pytest.raises(ConfigError, match=r"touchdown\.max_sink_m_s = 0\.5: allowed range"):
+        load_config(None, {"touchdown.max_sink_m_s": 0.5})
+    with pytest.raises(ConfigError, match="hover_uncertainty"):
+        load_config(None, {"touchdown.hover_uncertainty": 0.3})
+    with pytest.raises(ConfigError, match="min_sink_m_s"):
+        load_config(None, {"touchdown.still_speed_m_s": 0.08})
