@@ -15,6 +15,7 @@ aborts (the mission hands the vehicle to PX4), never a cut in the air.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import enum
 import functools
@@ -31,6 +32,8 @@ from companion.types import AttitudeSample, RateThrustSetpoint, StateEstimate
 
 #: the plan's final sink rate is the mean slope of its height reference over this long before tf
 PLAN_SINK_WINDOW_S = 0.1
+#: low-pass time constant of the hover thrust measured during the landing (evidence (a) of touchdown)
+HOVER_TAU_S = 0.2
 
 
 class Phase(enum.Enum):
@@ -96,6 +99,8 @@ class FlightCore:
         self._plan_sink = math.nan
         self._prev_ref: tuple[float, float] | None = None
         self.hover_thrust_meas: float | None = None
+        lag_ticks = 1 + int(cfg.touchdown.thrust_lag_s * 1e9 / cfg.loop.period_ns)
+        self._thrust_hist: collections.deque[float] = collections.deque(maxlen=lag_ticks)
         self.last_att_rx_ns: int | None = None
         self.last_setpoint: RateThrustSetpoint | None = None
         self.fault: str | None = None
@@ -151,7 +156,6 @@ class FlightCore:
             est = self.estimator.estimate()
             if est is not None and est.valid and est.is_finite() and hasattr(self.controller, "rewarm"):
                 self.controller.rewarm(est)
-            self.hover_thrust_meas = None     # measure the hover thrust as flown in OFFBOARD only
         elif name == "abort":
             self.fault = self.fault or str(args.get("reason", "abort"))
             self.phase = Phase.ABORTED
@@ -229,9 +233,11 @@ class FlightCore:
             self.phase = Phase.ABORTED
             return TickResult(None, self.phase, est, None, self.fault)
         self.last_setpoint = sp
-        if self.phase == Phase.HOLD:
-            self._measure_hover(est, sp)
-        elif (self.phase == Phase.LANDING and self.tf_s is not None
+        self._thrust_hist.append(sp.thrust_norm)
+        if self.phase == Phase.LANDING and self.sink_start_s is None and not (
+                self.td_diag and self.td_diag.get("td_stopped")):
+            self._measure_hover(est)
+        if (self.phase == Phase.LANDING and self.tf_s is not None
               and t_s < self.tf_s - 2e-9 * self.cfg.loop.period_ns):   # the last ticks jump to the end value
             self._track_plan_sink(t_s, diag.y_ref[0])
         if self.phase in (Phase.HOLD, Phase.LANDING):
@@ -261,10 +267,12 @@ class FlightCore:
         armed = self.sink_start_s is not None or t_s >= self.tf_s or above <= tcfg.arm_height_m
         if not armed:
             return None
-        dec = td.step(tcfg, self.td_state, self._touchdown_input(est, t_s))
+        x = self._touchdown_input(est, t_s)
+        dec = td.step(tcfg, self.td_state, x)
         self.td_state = dec.state
         sink = self.sink_start_s is not None
-        self.td_diag = {**dec.diag(), "td_sink_hold": float(sink), "td_sink_m_s": self.sink_m_s,
+        self.td_diag = {**dec.diag(), "td_acc_up_m_s2": x.acc_up_m_s2, "td_thrust_ratio": x.thrust_ratio,
+                        "td_range_rate_m_s": x.range_rate_m_s, "td_sink_hold": float(sink), "td_sink_m_s": self.sink_m_s,
                         "td_sink_elapsed_s": t_s - self.sink_start_s if sink else 0.0,
                         "td_bound_s": self.sink_bound_s}
         if dec.state.contact:
@@ -312,19 +320,25 @@ class FlightCore:
         e = self.estimator
         tilt_cos = math.cos(est.roll_rad) * math.cos(est.pitch_rad)
         hover = self.hover_thrust_meas or self.cfg.controller.vehicle.hover_thrust_norm
-        thrust = self.last_setpoint.thrust_norm if self.last_setpoint is not None else math.nan
+        thrust = max(self._thrust_hist) if self._thrust_hist else math.nan
         return td.TouchdownInput(
             t_s=t_s, vz_up_m_s=est.vz_up_m_s,
             range_rate_m_s=e.range_rate(self.cfg.touchdown.range_rate_window_s),
             acc_up_m_s2=e.acc_up if e.acc_up is not None else math.nan,
             thrust_ratio=thrust * tilt_cos / hover, landed_state=e.landed_state)
 
-    def _measure_hover(self, est: StateEstimate, sp: RateThrustSetpoint) -> None:
-        """Hover thrust as flown (tilt-corrected commanded thrust, low-passed over ~1 s of HOLD)."""
-        t = sp.thrust_norm * math.cos(est.roll_rad) * math.cos(est.pitch_rad)
+    def _measure_hover(self, est: StateEstimate) -> None:
+        """Hover thrust as flown just before touchdown: the felt thrust (commanded ``thrust_lag_s``
+        ago) times cos(tilt), scaled by g / (g + vertical acceleration) from the IMU, low-passed
+        over ``HOVER_TAU_S``. Measured at touchdown height, so ground effect is in it."""
+        acc = self.estimator.acc_up
+        if not self._thrust_hist or acc is None or not math.isfinite(acc):
+            return
+        g = td.GRAVITY_M_S2
+        t = self._thrust_hist[0] * math.cos(est.roll_rad) * math.cos(est.pitch_rad) * g / max(0.5 * g, g + acc)
         h = self.hover_thrust_meas
-        a = self.cfg.loop.period_ns * 1e-9
-        self.hover_thrust_meas = t if h is None else h + min(1.0, a) * (t - h)
+        a = min(1.0, self.cfg.loop.period_ns * 1e-9 / HOVER_TAU_S)
+        self.hover_thrust_meas = t if h is None else h + a * (t - h)
 
     def _track_plan_sink(self, t_s: float, ref_h: float) -> None:
         """The plan's final sink rate (m/s, down positive): mean slope of the height reference over

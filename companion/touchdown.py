@@ -10,12 +10,22 @@ real ground by centimetres). Evidence, each tick, from what PX4 sends:
     accelerates the vehicle down at >= ``(thrust_margin - hover_uncertainty) g`` (the hover thrust
     known to ``hover_uncertainty``, as a fraction); on the ground the normal force cancels it. The
     threshold sits half way: ``acc_up >= -a_support``, ``a_support = (thrust_margin -
-    hover_uncertainty) g / 2`` (0.49 m/s^2 with 0.2 / 0.1), ~10 sigma of the 0.05 m/s^2 IMU noise.
+    hover_uncertainty) g / 2`` (0.49 m/s^2 with 0.15 / 0.05), ~10 sigma of the 0.05 m/s^2 IMU noise.
+    The hover thrust is measured in flight over the last ~0.2 s before the planned touchdown (felt
+    thrust x cos(tilt) x g / (g + IMU vertical acceleration)), at touchdown height: its error is
+    the ground-effect change over the last centimetres and the thrust model's residual, ~5 %.
 (b) stopped: the EKF vertical velocity (LOCAL_POSITION_NED through the height filter) and the
     rangefinder's range rate are both ~0: ``|vz| <= still_speed_m_s`` (0.05 m/s: >= 3 sigma of the
     filtered velocity noise, 0.01-0.015 m/s, and half the slowest sink ``min_sink_m_s`` held before
     contact), ``|range rate| <= 3 sqrt(2) sigma_range / window`` (``range_rate_max_m_s``).
     (a) and (b) together, held for ``confirm_s``, declare contact.
+(a') impact: the IMU's vertical acceleration above ``a_impact = 2 hover_uncertainty g`` while the
+    thrust is not above hover: in the air that thrust gives at most ``hover_uncertainty g``; a gear
+    stopping ``v`` on stiffness ``k`` decelerates at ~``v sqrt(k / m)`` (0.1 m/s, 1e3 N/m, 1.6 kg:
+    2.5 m/s^2; stiffer: more). An impact seen within ``impact_window_s`` replaces (b): (a) held
+    for ``confirm_s`` after it declares contact (the KF's velocity rings for ~0.1 s after an impact).
+The thrust in (a)/(a') is the largest commanded over the last ``thrust_lag_s`` (link latency + motor
+lag: the vehicle still feels the earlier, higher thrust).
 (c) PX4's ``landed_state`` (EXTENDED_SYS_STATE) ON_GROUND: PX4's own land detector, with its own
     hysteresis; contact at once.
 (d) leg switches, where a vehicle has them (``leg_contact``): contact at once.
@@ -52,8 +62,8 @@ MAV_LANDED_STATE_ON_GROUND = 1
 class TouchdownConfig:
     """Thresholds of the contact detector and the sink hold (units in the names; see the module doc)."""
 
-    thrust_margin: float = 0.2             # -, thrust below hover (fraction) that counts as pushing down
-    hover_uncertainty: float = 0.1         # -, fractional error of the hover thrust the controller knows
+    thrust_margin: float = 0.15            # -, thrust below hover (fraction) that counts as pushing down
+    hover_uncertainty: float = 0.05        # -, error of the hover thrust measured just before touchdown (fraction)
     still_speed_m_s: float = 0.05          # m/s, |EKF vertical speed| below this = stopped
     range_std_m: float = 0.005             # m, rangefinder noise (sets range_rate_max_m_s)
     range_rate_window_s: float = 0.2       # s, baseline of the rangefinder range rate
@@ -63,6 +73,8 @@ class TouchdownConfig:
     max_sink_m_s: float = 0.3              # m/s, fastest sink held until contact
     height_uncertainty_m: float = 0.2      # m, the ground may be this far below the expected touchdown
     contact_stiffness_n_m: float = 1.0e3   # N/m, softest surface per foot assumed for the delay bound
+    thrust_lag_s: float = 0.06             # s, commanded -> felt thrust (link latency + PX4 + motor lag)
+    impact_window_s: float = 0.2           # s, an impact this recent stands in for "stopped"
     push_time_s: float = 0.15              # s, height loop: stopped -> thrust thrust_margin below hover
     sink_hold_bandwidth_rad_s: float = 6.0  # rad/s, PD of the sink hold (critically damped; push_time_s follows)
     use_landed_state: bool = True          # PX4's EXTENDED_SYS_STATE ON_GROUND counts as contact
@@ -84,6 +96,8 @@ class TouchdownConfig:
         rng("height_uncertainty_m", 0.0, 2.0)
         rng("contact_stiffness_n_m", 0.0, 1e7)
         rng("push_time_s", 0.0, 2.0)
+        rng("thrust_lag_s", -1e-12, 1.0)
+        rng("impact_window_s", 0.0, 2.0)
         rng("sink_hold_bandwidth_rad_s", 0.5, 30.0)
         if self.hover_uncertainty >= self.thrust_margin:
             raise ConfigError(f"touchdown.hover_uncertainty = {self.hover_uncertainty!r} must be < "
@@ -100,6 +114,11 @@ class TouchdownConfig:
     def a_support_m_s2(self) -> float:
         """(a): vertical acceleration above -this while pushing down = supported by the ground."""
         return 0.5 * (self.thrust_margin - self.hover_uncertainty) * GRAVITY_M_S2
+
+    @property
+    def a_impact_m_s2(self) -> float:
+        """(a'): vertical acceleration above this with thrust <= hover = the ground decelerating us."""
+        return 2.0 * max(self.hover_uncertainty, 0.05) * GRAVITY_M_S2
 
     @property
     def range_rate_max_m_s(self) -> float:
@@ -133,7 +152,7 @@ class TouchdownInput:
     vz_up_m_s: float              # EKF vertical speed through the height filter, up positive
     range_rate_m_s: float         # rangefinder range rate over the window
     acc_up_m_s2: float            # IMU vertical acceleration (specific force rotated + g), up positive
-    thrust_ratio: float           # commanded thrust * cos(tilt) / hover thrust
+    thrust_ratio: float           # largest commanded thrust over thrust_lag_s * cos(tilt) / hover thrust
     landed_state: int = 0         # MAV_LANDED_STATE as PX4 reports it (0: unknown)
     leg_contact: bool | None = None
 
@@ -143,6 +162,7 @@ class TouchdownState:
     """Detector memory: when (a)+(b) started holding, and the decision once made."""
 
     since_s: float = math.nan
+    impact_s: float = math.nan    # last impact seen
     contact: bool = False
     reason: str = ""
 
@@ -154,10 +174,13 @@ class TouchdownDecision:
     pushed: bool
     supported: bool
 
+    impact: bool = False
+
     def diag(self) -> dict[str, float]:
         """Flat numbers for the /control/diag channel."""
         s = self.state
         return {"td_stopped": float(self.stopped), "td_pushed": float(self.pushed),
+                "td_impact": float(self.impact), "td_impact_s": s.impact_s,
                 "td_supported": float(self.supported), "td_contact": float(s.contact),
                 "td_since_s": s.since_s,
                 "td_reason": float(_REASON_CODE.get(s.reason, 0))}
@@ -174,19 +197,24 @@ def step(cfg: TouchdownConfig, state: TouchdownState, x: TouchdownInput) -> Touc
                and (not math.isfinite(rr) or abs(rr) <= cfg.range_rate_max_m_s))
     pushed = math.isfinite(x.thrust_ratio) and x.thrust_ratio <= 1.0 - cfg.thrust_margin
     supported = pushed and math.isfinite(acc) and acc >= -cfg.a_support_m_s2
+    impact = (math.isfinite(x.thrust_ratio) and x.thrust_ratio <= 1.0 and math.isfinite(acc)
+              and acc >= cfg.a_impact_m_s2)
     if state.contact:
-        return TouchdownDecision(state, stopped, pushed, supported)
+        return TouchdownDecision(state, stopped, pushed, supported, impact)
+    impact_s = x.t_s if impact else state.impact_s
+    recent_impact = math.isfinite(impact_s) and x.t_s - impact_s <= cfg.impact_window_s
     reason = ""
     since = state.since_s
     if x.leg_contact:
         reason = "leg_switch"
     elif cfg.use_landed_state and x.landed_state == MAV_LANDED_STATE_ON_GROUND:
         reason = "landed_state"
-    elif stopped and supported:
+    elif supported and (stopped or recent_impact):
         if not math.isfinite(since):
             since = x.t_s
         if x.t_s - since >= cfg.confirm_s - 1e-9:
             reason = "signature"
     else:
         since = math.nan
-    return TouchdownDecision(TouchdownState(since, bool(reason), reason), stopped, pushed, supported)
+    return TouchdownDecision(TouchdownState(since, impact_s, bool(reason), reason),
+                             stopped, pushed, supported, impact)

@@ -57,7 +57,7 @@ def _noise_in_air(seed: int, hover_error: float):
 
 
 @pytest.mark.parametrize("seed", range(6))
-@pytest.mark.parametrize("hover_error", [0.0, 0.1])
+@pytest.mark.parametrize("hover_error", [0.0, 0.05])
 def test_sensor_noise_alone_never_declares_contact(seed, hover_error):
     assert _run(_noise_in_air(seed, hover_error), 5000) is None
 
@@ -132,10 +132,10 @@ def test_derived_thresholds_and_bounds():
 
 def test_config_section_printed_and_validated():
     text = to_toml(load_config())
-    assert "[touchdown]" in text and "thrust_margin = 0.2" in text and "max_sink_m_s = 0.3" in text
+    assert "[touchdown]" in text and "thrust_margin = 0.15" in text and "max_sink_m_s = 0.3" in text
     with pytest.raises(ConfigError, match=r"touchdown\.max_sink_m_s = 0\.5: allowed range"):
         load_config(None, {"touchdown.max_sink_m_s": 0.5})
     with pytest.raises(ConfigError, match="hover_uncertainty"):
-        load_config(None, {"touchdown.hover_uncertainty": 0.3})
+        load_config(None, {"touchdown.hover_uncertainty": 0.2})
     with pytest.raises(ConfigError, match="min_sink_m_s"):
         load_config(None, {"touchdown.still_speed_m_s": 0.08})

@@ -117,7 +117,7 @@ def test_no_ground_within_the_bound_holds_instead_of_falling():
 
 def test_detector_decisions_replay_identically(tmp_path):
     from companion.recording.mcap_recorder import McapRecorder
-    from companion.recording.replay import replay_log
+    from companion.recording.replay import read_log, replay
     cfg = load_config(None, {"gear": {"height_m": 0.17}})
     opts = DemoOptions(mismatch="paper", seed=2, max_sim_s=40.0)
     path = tmp_path / "td.mcap"
@@ -125,5 +125,9 @@ def test_detector_decisions_replay_identically(tmp_path):
         run = LockstepRun(cfg, opts, recorder=rec)
         res = asyncio.run(asyncio.wait_for(run.run(), timeout=180))
     assert res.mission.ok, res.mission.reason
-    _run, report = replay_log(path)
-    assert report.identical, report
+    recorded = read_log(path)
+    from companion.types import VehicleStatus
+    assert any(isinstance(c[2], VehicleStatus) for c in recorded.calls)   # landed_state recorded
+    report = replay(recorded)
+    assert report.identical and report.phase_mismatches == 0, report
+    assert report.final_phase == "cut"
