@@ -272,7 +272,7 @@ class FlightCore:
         self.td_state = dec.state
         sink = self.sink_start_s is not None
         self.td_diag = {**dec.diag(), "td_acc_up_m_s2": x.acc_up_m_s2, "td_thrust_ratio": x.thrust_ratio,
-                        "td_range_rate_m_s": x.range_rate_m_s, "td_sink_hold": float(sink), "td_sink_m_s": self.sink_m_s,
+                        "td_range_rate_m_s": x.range_rate_m_s, "td_vz_up_m_s": x.vz_up_m_s, "td_impulse_m_s": x.impulse_m_s, "td_sink_hold": float(sink), "td_sink_m_s": self.sink_m_s,
                         "td_sink_elapsed_s": t_s - self.sink_start_s if sink else 0.0,
                         "td_bound_s": self.sink_bound_s}
         if dec.state.contact:
@@ -321,11 +321,14 @@ class FlightCore:
         tilt_cos = math.cos(est.roll_rad) * math.cos(est.pitch_rad)
         hover = self.hover_thrust_meas or self.cfg.controller.vehicle.hover_thrust_norm
         thrust = max(self._thrust_hist) if self._thrust_hist else math.nan
+        w = self.cfg.touchdown.impulse_window_s
         return td.TouchdownInput(
             t_s=t_s, vz_up_m_s=est.vz_up_m_s,
             range_rate_m_s=e.range_rate(self.cfg.touchdown.range_rate_window_s),
             acc_up_m_s2=e.acc_up if e.acc_up is not None else math.nan,
-            thrust_ratio=thrust * tilt_cos / hover, landed_state=e.landed_state)
+            thrust_ratio=thrust * tilt_cos / hover, landed_state=e.landed_state,
+            above_td_m=est.height_m - self.controller.touchdown_height_m,
+            impulse_m_s=e.velocity_impulse(w), impulse_prev_m_s=e.velocity_impulse(w, lag=1))
 
     def _measure_hover(self, est: StateEstimate) -> None:
         """Hover thrust as flown just before touchdown: the felt thrust (commanded ``thrust_lag_s``

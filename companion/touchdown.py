@@ -29,6 +29,20 @@ lag: the vehicle still feels the earlier, higher thrust).
 (c) PX4's ``landed_state`` (EXTENDED_SYS_STATE) ON_GROUND: PX4's own land detector, with its own
     hysteresis; contact at once.
 (d) leg switches, where a vehicle has them (``leg_contact``): contact at once.
+(e) fast path, impulse: the vertical velocity change the IMU did not see (LOCAL_POSITION velocity
+    ``v(t) - v(t - impulse_window_s)`` minus the integral of the IMU's vertical acceleration between,
+    :meth:`~companion.estimation.estimator.Estimator.velocity_impulse`) at least ``impulse_dv_m_s``
+    on two consecutive position samples, with the height estimate within ``fast_height_m`` of the
+    planned touchdown height: contact at once. Thrust, drag and gusts are forces the IMU feels, so
+    in the air this residual is noise only, ``sqrt(2) sigma_v`` (0.028 m/s at 0.02 m/s velocity
+    noise); a stiff gear stops the sink between the 50 Hz IMU samples (the four-feet bounce lasts
+    ~20 ms at 1e4 N/m per foot), which the IMU misses but the velocity shows: the whole sink
+    ``v >= min_sink_m_s``. ``impulse_dv_m_s`` = 0.08 m/s, ~3 sigma per sample and below the slowest
+    held sink 0.1 m/s; two independent samples and the height gate make a false fast contact
+    ~(2e-3)^2 per sample inside the +-2 cm band, which a sink crosses in <= 0.4 s (20 samples). ``fast_height_m`` (0.02 m):
+    the height estimate's error at the touchdown height (rangefinder noise filtered, gear
+    compression m g / 4k < 1 mm); with the geometry wrong by more the slow path (a)-(b) decides.
+    Delay: the stop (~20 ms) + 2 position samples (``position_period_s``) -> ~40-60 ms.
 
 Worst-case detection delay after first contact, sinking at ``v <= max_sink_m_s``:
 ``t_stop + t_push + confirm_s``. ``t_stop`` = the gear stopping the vehicle, ~4/omega critically
@@ -38,7 +52,8 @@ foot; 1.6 kg: 50 ms at 1e4 N/m, 160 ms at the 1e3 N/m ``contact_stiffness_n_m`` 
 hold, a PD of bandwidth ``w``: at once ``2 w v / g`` below hover from the damping, then ``w^2 v / g``
 more per second; with w = 6 rad/s and v = 0.1 m/s: 0.12 at once, 0.2 after 0.03 s; ``push_time_s``
 0.15 s leaves margin for the thrust path's lag);
-``confirm_s`` spans 3 IMU samples at 50 Hz (0.06 s). :func:`worst_case_delay_s` evaluates it.
+``confirm_s`` spans 3 IMU samples at 50 Hz (0.06 s). :func:`worst_case_delay_s` evaluates it (the
+slow path bounds the fast one, which needs no push and no confirmation).
 
 No contact: from the moment the planned touchdown is reached, the vehicle keeps sinking at
 ``v_sink >= min_sink_m_s``; the ground is at most ``height_uncertainty_m`` below the expected
@@ -78,6 +93,10 @@ class TouchdownConfig:
     push_time_s: float = 0.15              # s, height loop: stopped -> thrust thrust_margin below hover
     sink_hold_bandwidth_rad_s: float = 6.0  # rad/s, PD of the sink hold (critically damped; push_time_s follows)
     use_landed_state: bool = True          # PX4's EXTENDED_SYS_STATE ON_GROUND counts as contact
+    fast_height_m: float = 0.02            # m, fast path (e): |height - touchdown height| within this
+    impulse_dv_m_s: float = 0.08           # m/s, fast path (e): velocity change the IMU did not see (~3 sigma, < min_sink_m_s)
+    impulse_window_s: float = 0.06         # s, fast path (e): baseline of that change (3 position samples at 50 Hz)
+    position_period_s: float = 0.02        # s, LOCAL_POSITION_NED period (50 Hz): the fast path confirms over 2 samples
 
     def __post_init__(self) -> None:
         def rng(name: str, lo: float, hi: float) -> None:
@@ -99,6 +118,14 @@ class TouchdownConfig:
         rng("thrust_lag_s", -1e-12, 1.0)
         rng("impact_window_s", 0.0, 2.0)
         rng("sink_hold_bandwidth_rad_s", 0.5, 30.0)
+        rng("fast_height_m", -1e-12, 0.2)
+        rng("impulse_dv_m_s", 0.0, 1.0)
+        rng("impulse_window_s", 0.0, 1.0)
+        rng("position_period_s", 0.0, 1.0)
+        if self.impulse_dv_m_s > self.min_sink_m_s:
+            raise ConfigError(f"touchdown.impulse_dv_m_s = {self.impulse_dv_m_s!r} must be <= "
+                              f"touchdown.min_sink_m_s = {self.min_sink_m_s!r} (a stop from the slowest "
+                              "held sink must show)")
         if self.hover_uncertainty >= self.thrust_margin:
             raise ConfigError(f"touchdown.hover_uncertainty = {self.hover_uncertainty!r} must be < "
                               f"touchdown.thrust_margin = {self.thrust_margin!r} (else thrust below hover "
@@ -155,6 +182,9 @@ class TouchdownInput:
     thrust_ratio: float           # largest commanded thrust over thrust_lag_s * cos(tilt) / hover thrust
     landed_state: int = 0         # MAV_LANDED_STATE as PX4 reports it (0: unknown)
     leg_contact: bool | None = None
+    above_td_m: float = math.nan  # height estimate minus the planned touchdown height
+    impulse_m_s: float = math.nan       # velocity change the IMU did not see, newest position sample
+    impulse_prev_m_s: float = math.nan  # ... the same one position sample earlier
 
 
 @dataclass(frozen=True, slots=True)
@@ -175,19 +205,21 @@ class TouchdownDecision:
     supported: bool
 
     impact: bool = False
+    impulse: bool = False
 
     def diag(self) -> dict[str, float]:
         """Flat numbers for the /control/diag channel."""
         s = self.state
         return {"td_stopped": float(self.stopped), "td_pushed": float(self.pushed),
                 "td_impact": float(self.impact), "td_impact_s": s.impact_s,
+                "td_impulse": float(self.impulse),
                 "td_supported": float(self.supported), "td_contact": float(s.contact),
                 "td_since_s": s.since_s,
                 "td_reason": float(_REASON_CODE.get(s.reason, 0))}
 
 
 #: reason -> number for the numeric diag channel (0: none yet)
-_REASON_CODE = {"": 0, "signature": 1, "landed_state": 2, "leg_switch": 3}
+_REASON_CODE = {"": 0, "signature": 1, "landed_state": 2, "leg_switch": 3, "impulse": 4}
 
 
 def step(cfg: TouchdownConfig, state: TouchdownState, x: TouchdownInput) -> TouchdownDecision:
@@ -199,8 +231,11 @@ def step(cfg: TouchdownConfig, state: TouchdownState, x: TouchdownInput) -> Touc
     supported = pushed and math.isfinite(acc) and acc >= -cfg.a_support_m_s2
     impact = (math.isfinite(x.thrust_ratio) and x.thrust_ratio <= 1.0 and math.isfinite(acc)
               and acc >= cfg.a_impact_m_s2)
+    impulse = (math.isfinite(x.above_td_m) and abs(x.above_td_m) <= cfg.fast_height_m
+               and math.isfinite(x.impulse_m_s) and x.impulse_m_s >= cfg.impulse_dv_m_s
+               and math.isfinite(x.impulse_prev_m_s) and x.impulse_prev_m_s >= cfg.impulse_dv_m_s)
     if state.contact:
-        return TouchdownDecision(state, stopped, pushed, supported, impact)
+        return TouchdownDecision(state, stopped, pushed, supported, impact, impulse)
     impact_s = x.t_s if impact else state.impact_s
     recent_impact = math.isfinite(impact_s) and x.t_s - impact_s <= cfg.impact_window_s
     reason = ""
@@ -209,6 +244,8 @@ def step(cfg: TouchdownConfig, state: TouchdownState, x: TouchdownInput) -> Touc
         reason = "leg_switch"
     elif cfg.use_landed_state and x.landed_state == MAV_LANDED_STATE_ON_GROUND:
         reason = "landed_state"
+    elif impulse:
+        reason = "impulse"
     elif supported and (stopped or recent_impact):
         if not math.isfinite(since):
             since = x.t_s
@@ -217,4 +254,4 @@ def step(cfg: TouchdownConfig, state: TouchdownState, x: TouchdownInput) -> Touc
     else:
         since = math.nan
     return TouchdownDecision(TouchdownState(since, impact_s, bool(reason), reason),
-                             stopped, pushed, supported, impact)
+                             stopped, pushed, supported, impact, impulse)

@@ -115,6 +115,8 @@ class Estimator:
     acc_up: float | None = None
     landed_state: int = 0             # MAV_LANDED_STATE from the newest VehicleStatus (0: unknown)
     _rng_hist: deque = field(default_factory=lambda: deque(maxlen=64))   # (t_boot_s, distance_m)
+    # (t_boot_s, measured vertical velocity, integral of acc_up up to then): the velocity impulse
+    _vel_hist: deque = field(default_factory=lambda: deque(maxlen=32))
     _est_key: tuple = ()
     _est: StateEstimate | None = None
 
@@ -214,6 +216,7 @@ class Estimator:
         p, v = s.pos_ned_m, s.vel_ned_m_s
         h_meas = (self.plane_c - (n[0] * p[0] + n[1] * p[1] + n[2] * p[2])) / n[2]
         v_meas = -(n[0] * v[0] + n[1] * v[1] + n[2] * v[2]) / n[2]
+        self._track_impulse(s.t_boot_s, v_meas)
         cfg = self.cfg
         if self.kf_t is None or not math.isfinite(self.kf_h):
             self.kf_h, self.kf_v, self.kf_t = h_meas, v_meas, s.t_boot_s
@@ -247,7 +250,35 @@ class Estimator:
         p11, p12, p22 = p11 - k1 * p12, (1 - k2) * p12, (1 - k2) * p22
         self.kf_p = (p11, p12, p22)
 
+    def _track_impulse(self, t_s: float, v_meas: float) -> None:
+        """Keep the measured vertical velocity and the running integral of the IMU's vertical
+        acceleration (held between samples) at each position sample."""
+        hist = self._vel_hist
+        a = self.acc_up if self.acc_up is not None else math.nan
+        if not hist:
+            hist.append((t_s, v_meas, 0.0))
+            return
+        t0, _v0, i0 = hist[-1]
+        if t_s > t0:
+            hist.append((t_s, v_meas, i0 + a * (t_s - t0)))
+
     # ----------------------------------------------------------------- outputs
+    def velocity_impulse(self, window_s: float, lag: int = 0) -> float:
+        """Vertical velocity change (m/s, up positive) over ``window_s`` the IMU did not see:
+        measured ``v(t) - v(t - window)`` minus the integral of ``acc_up`` between; ``lag`` position
+        samples back from the newest. Thrust, drag and gusts are forces the IMU feels, so in the air
+        this is noise (~sqrt(2) x the velocity noise); a gear stopping the vehicle between the
+        50 Hz IMU samples shows as the stopped sink speed. NaN without such a pair."""
+        hist = self._vel_hist
+        if len(hist) < 2 + lag:
+            return math.nan
+        t1, v1, i1 = hist[-1 - lag]
+        for k in range(len(hist) - 2 - lag, -1, -1):
+            t0, v0, i0 = hist[k]
+            if t1 - t0 >= window_s - 1e-6:
+                return (v1 - v0) - (i1 - i0)
+        return math.nan
+
     def range_rate(self, window_s: float) -> float:
         """Range rate (m/s, positive = range growing) from the newest accepted rangefinder sample
         and the newest one at least ``window_s`` older; NaN without such a pair."""

@@ -139,3 +139,63 @@ def test_config_section_printed_and_validated():
         load_config(None, {"touchdown.hover_uncertainty": 0.2})
     with pytest.raises(ConfigError, match="min_sink_m_s"):
         load_config(None, {"touchdown.still_speed_m_s": 0.08})
+
+
+def _impulse_signal(seed: int, above_td_m: float, contact_at_s: float | None, v0: float = 0.1,
+                    gust_m_s2: float = 0.5):
+    """Position samples at 50 Hz (velocity noise 0.02 m/s, as the SITL's), the IMU at 50 Hz feeling
+    gust-like accelerations (0.5 m/s^2 random, held 0.1 s); the velocity-impulse residual computed
+    as the estimator does. With ``contact_at_s`` the sink ``v0`` stops within 20 ms then."""
+    rng = np.random.default_rng(seed)
+    st = {"v": -v0, "gust": 0.0, "I": 0.0, "acc": 0.0}
+    hist: list[tuple[float, float, float]] = []
+
+    def imp(lag: int) -> float:
+        if len(hist) < 4 + lag:
+            return math.nan
+        t1, v1, i1 = hist[-1 - lag]
+        t0, v0_, i0 = hist[-4 - lag]
+        return (v1 - v0_) - (i1 - i0)
+
+    def sig(k: int, t: float) -> td.TouchdownInput:
+        if k % 25 == 0:
+            st["gust"] = gust_m_s2 * rng.standard_normal() - 2.0 * (st["v"] + v0)   # gusts; sink held ~v0
+        a = st["gust"]
+        if contact_at_s is not None and contact_at_s <= t < contact_at_s + 0.02:
+            a += v0 / 0.02                       # the gear stops the sink in 20 ms
+        if contact_at_s is not None and t >= contact_at_s + 0.02:
+            st["v"], a = 0.0, 0.0
+        else:
+            st["v"] += a * DT
+        if k % 5 == 0:
+            st["acc"] = (st["gust"] if contact_at_s is None or t < contact_at_s else 0.0) \
+                + 0.05 * rng.standard_normal()   # 50 Hz IMU, point-sampled: misses the 20 ms stop
+            st["I"] += st["acc"] * 5 * DT
+            hist.append((t, st["v"] + 0.02 * rng.standard_normal(), st["I"]))
+        return td.TouchdownInput(t, st["v"], math.nan, st["acc"], 1.0, above_td_m=above_td_m,
+                                 impulse_m_s=imp(0), impulse_prev_m_s=imp(1))
+    return sig
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_fast_path_quiet_in_gusts_at_and_above_touchdown_height(seed):
+    # sinking through the touchdown height in gusts: the IMU feels what moves the vehicle
+    assert _run(_impulse_signal(seed, 0.0, None), 5000) is None
+    # hovering well above the ground in gusts: the height gate keeps the fast path off
+    assert _run(_impulse_signal(seed, 1.0, None, v0=0.0), 5000) is None
+
+
+def test_fast_path_declares_a_stiff_contact_within_60_ms():
+    # a 0.15 m/s stop is ~2.5 sigma above the threshold on each of the two samples: most contacts
+    # are declared at once, the rest by the slow path; never before the contact
+    times = [_run(_impulse_signal(seed, 0.0, 1.0, v0=0.15, gust_m_s2=0.0), 1000) for seed in range(20)]
+    fast = [t for t in times if t is not None]
+    assert len(fast) >= 17, times
+    bound = 1.0 + 0.02 + 2 * CFG.position_period_s + CFG.impulse_window_s
+    assert all(1.0 <= t <= bound for t in fast), times
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_fast_path_needs_the_touchdown_height(seed):
+    # the same stop far from the touchdown height (geometry wrong): the fast path stays off
+    assert _run(_impulse_signal(seed, 0.1, 1.0, v0=0.15, gust_m_s2=0.0), 1000) is None
