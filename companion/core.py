@@ -328,7 +328,9 @@ class FlightCore:
             acc_up_m_s2=e.acc_up if e.acc_up is not None else math.nan,
             thrust_ratio=thrust * tilt_cos / hover, landed_state=e.landed_state,
             above_td_m=est.height_m - self.controller.touchdown_height_m,
-            impulse_m_s=e.velocity_impulse(w), impulse_prev_m_s=e.velocity_impulse(w, lag=1))
+            impulse_m_s=e.velocity_impulse(w), impulse_prev_m_s=e.velocity_impulse(w, lag=1),
+            thrust_felt_ratio=(sum(self._thrust_hist) / len(self._thrust_hist) * tilt_cos / hover
+                               if self._thrust_hist else math.nan))
 
     def _measure_hover(self, est: StateEstimate) -> None:
         """Hover thrust as flown just before touchdown: the felt thrust (commanded ``thrust_lag_s``

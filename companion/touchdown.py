@@ -19,8 +19,9 @@ real ground by centimetres). Evidence, each tick, from what PX4 sends:
     filtered velocity noise, 0.01-0.015 m/s, and half the slowest sink ``min_sink_m_s`` held before
     contact), ``|range rate| <= 3 sqrt(2) sigma_range / window`` (``range_rate_max_m_s``).
     (a) and (b) together, held for ``confirm_s``, declare contact.
-(a') impact: the IMU's vertical acceleration above ``a_impact = 2 hover_uncertainty g`` while the
-    thrust is not above hover: in the air that thrust gives at most ``hover_uncertainty g``; a gear
+(a') impact: the IMU's vertical acceleration beyond what the thrust felt explains (the mean
+    command over ``thrust_lag_s``, the motors low-pass it: ``acc - max(0, ratio - 1) g``) above
+    ``a_impact = 2 hover_uncertainty g``: in the air that thrust gives at most ``hover_uncertainty g``; a gear
     stopping ``v`` on stiffness ``k`` decelerates at ~``v sqrt(k / m)`` (0.1 m/s, 1e3 N/m, 1.6 kg:
     2.5 m/s^2; stiffer: more). An impact seen within ``impact_window_s`` replaces (b): (a) held
     for ``confirm_s`` after it declares contact (the KF's velocity rings for ~0.1 s after an impact).
@@ -43,6 +44,12 @@ lag: the vehicle still feels the earlier, higher thrust).
     the height estimate's error at the touchdown height (rangefinder noise filtered, gear
     compression m g / 4k < 1 mm); with the geometry wrong by more the slow path (a)-(b) decides.
     Delay: the stop (~20 ms) + 2 position samples (``position_period_s``) -> ~40-60 ms.
+
+(f) fast path, hard impact: that unexplained acceleration at least ``hard_impact_m_s2`` (2.5 m/s^2,
+    ~0.25 g: 50 sigma of the IMU noise, 5x the hover thrust's error; a stiff gear stopping a
+    0.1 m/s sink shows 3-20 m/s^2 in the 50 Hz sample that catches it) with the height estimate
+    within ``fast_height_m`` of the touchdown height: contact at once, one IMU sample after the
+    contact. In the air only a force the thrust does not make (a collision) gives it.
 
 Worst-case detection delay after first contact, sinking at ``v <= max_sink_m_s``:
 ``t_stop + t_push + confirm_s``. ``t_stop`` = the gear stopping the vehicle, ~4/omega critically
@@ -97,6 +104,7 @@ class TouchdownConfig:
     impulse_dv_m_s: float = 0.08           # m/s, fast path (e): velocity change the IMU did not see (~3 sigma, < min_sink_m_s)
     impulse_window_s: float = 0.06         # s, fast path (e): baseline of that change (3 position samples at 50 Hz)
     position_period_s: float = 0.02        # s, LOCAL_POSITION_NED period (50 Hz): the fast path confirms over 2 samples
+    hard_impact_m_s2: float = 2.5          # m/s^2, fast path (f): IMU acceleration beyond what the thrust explains (~0.25 g)
 
     def __post_init__(self) -> None:
         def rng(name: str, lo: float, hi: float) -> None:
@@ -122,6 +130,7 @@ class TouchdownConfig:
         rng("impulse_dv_m_s", 0.0, 1.0)
         rng("impulse_window_s", 0.0, 1.0)
         rng("position_period_s", 0.0, 1.0)
+        rng("hard_impact_m_s2", 0.0, 100.0)
         if self.impulse_dv_m_s > self.min_sink_m_s:
             raise ConfigError(f"touchdown.impulse_dv_m_s = {self.impulse_dv_m_s!r} must be <= "
                               f"touchdown.min_sink_m_s = {self.min_sink_m_s!r} (a stop from the slowest "
@@ -185,6 +194,7 @@ class TouchdownInput:
     above_td_m: float = math.nan  # height estimate minus the planned touchdown height
     impulse_m_s: float = math.nan       # velocity change the IMU did not see, newest position sample
     impulse_prev_m_s: float = math.nan  # ... the same one position sample earlier
+    thrust_felt_ratio: float = math.nan  # mean commanded thrust over thrust_lag_s * cos(tilt) / hover (NaN: thrust_ratio)
 
 
 @dataclass(frozen=True, slots=True)
@@ -219,7 +229,7 @@ class TouchdownDecision:
 
 
 #: reason -> number for the numeric diag channel (0: none yet)
-_REASON_CODE = {"": 0, "signature": 1, "landed_state": 2, "leg_switch": 3, "impulse": 4}
+_REASON_CODE = {"": 0, "signature": 1, "landed_state": 2, "leg_switch": 3, "impulse": 4, "hard_impact": 5}
 
 
 def step(cfg: TouchdownConfig, state: TouchdownState, x: TouchdownInput) -> TouchdownDecision:
@@ -229,10 +239,16 @@ def step(cfg: TouchdownConfig, state: TouchdownState, x: TouchdownInput) -> Touc
                and (not math.isfinite(rr) or abs(rr) <= cfg.range_rate_max_m_s))
     pushed = math.isfinite(x.thrust_ratio) and x.thrust_ratio <= 1.0 - cfg.thrust_margin
     supported = pushed and math.isfinite(acc) and acc >= -cfg.a_support_m_s2
-    impact = (math.isfinite(x.thrust_ratio) and x.thrust_ratio <= 1.0 and math.isfinite(acc)
-              and acc >= cfg.a_impact_m_s2)
-    impulse = (math.isfinite(x.above_td_m) and abs(x.above_td_m) <= cfg.fast_height_m
-               and math.isfinite(x.impulse_m_s) and x.impulse_m_s >= cfg.impulse_dv_m_s
+    # acceleration the thrust cannot explain: in the air the thrust felt (the mean commanded over
+    # the last thrust_lag_s, the motors low-pass it) gives (ratio - 1) g up, +- the hover error
+    # (in a_impact); a one-tick command spike must not mask an impact
+    felt = x.thrust_felt_ratio if math.isfinite(x.thrust_felt_ratio) else x.thrust_ratio
+    excess = (acc - max(0.0, felt - 1.0) * GRAVITY_M_S2
+              if math.isfinite(felt) and math.isfinite(acc) else math.nan)
+    impact = math.isfinite(excess) and excess >= cfg.a_impact_m_s2
+    near_td = math.isfinite(x.above_td_m) and abs(x.above_td_m) <= cfg.fast_height_m
+    hard = near_td and impact and excess >= cfg.hard_impact_m_s2
+    impulse = (near_td and math.isfinite(x.impulse_m_s) and x.impulse_m_s >= cfg.impulse_dv_m_s
                and math.isfinite(x.impulse_prev_m_s) and x.impulse_prev_m_s >= cfg.impulse_dv_m_s)
     if state.contact:
         return TouchdownDecision(state, stopped, pushed, supported, impact, impulse)
@@ -246,6 +262,8 @@ def step(cfg: TouchdownConfig, state: TouchdownState, x: TouchdownInput) -> Touc
         reason = "landed_state"
     elif impulse:
         reason = "impulse"
+    elif hard:
+        reason = "hard_impact"
     elif supported and (stopped or recent_impact):
         if not math.isfinite(since):
             since = x.t_s

@@ -199,3 +199,33 @@ def test_fast_path_declares_a_stiff_contact_within_60_ms():
 def test_fast_path_needs_the_touchdown_height(seed):
     # the same stop far from the touchdown height (geometry wrong): the fast path stays off
     assert _run(_impulse_signal(seed, 0.1, 1.0, v0=0.15, gust_m_s2=0.0), 1000) is None
+
+
+def test_hard_impact_near_touchdown_height_is_contact_at_once():
+    # one IMU sample of the gear stopping the sink: acceleration the thrust cannot explain
+    base = dict(t_s=0.0, vz_up_m_s=-0.07, range_rate_m_s=math.nan, acc_up_m_s2=3.3, thrust_ratio=1.27,
+                thrust_felt_ratio=1.02, above_td_m=0.005)
+    d = td.step(CFG, td.TouchdownState(), td.TouchdownInput(**base))
+    assert d.state.contact and d.state.reason == "hard_impact" and d.impact
+    # a thrust felt high enough to explain it, or the height far from touchdown: not this path
+    hi = td.step(CFG, td.TouchdownState(), td.TouchdownInput(**{**base, "thrust_felt_ratio": 1.3}))
+    assert not hi.state.contact and not hi.impact
+    far = td.step(CFG, td.TouchdownState(), td.TouchdownInput(**{**base, "above_td_m": 0.05}))
+    assert not far.state.contact and far.impact        # the slow path still remembers the impact
+    # below the hard threshold (a soft surface) the slow path decides
+    soft = td.step(CFG, td.TouchdownState(), td.TouchdownInput(**{**base, "acc_up_m_s2": 1.5,
+                                                                     "thrust_felt_ratio": 1.0}))
+    assert not soft.state.contact and soft.impact
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_hard_impact_quiet_in_air_noise_at_touchdown_height(seed):
+    rng = np.random.default_rng(100 + seed)
+    st = td.TouchdownState()
+    for k in range(500):
+        # gusty hover at the touchdown height: thrust swinging +-10 %, hover known to 5 %
+        thr = 1.0 + 0.1 * math.sin(0.02 * k) + 0.02 * rng.standard_normal()
+        acc = (thr * (1.0 + 0.05 * (seed % 3 - 1)) - 1.0) * G + 0.3 * rng.standard_normal()
+        st = td.step(CFG, st, td.TouchdownInput(0.004 * k, 0.02 * rng.standard_normal(), math.nan, acc,
+                                                thr, above_td_m=0.0, thrust_felt_ratio=thr)).state
+    assert not st.contact, st.reason

@@ -37,9 +37,10 @@ class ListRecorder:
         return [(t, f) for (tp, t, f) in self.rows if tp == name]
 
 
-def _fly(cfg_over: dict[str, Any] | None = None, plant_over: dict[str, Any] | None = None, seed: int = 1):
+def _fly(cfg_over: dict[str, Any] | None = None, plant_over: dict[str, Any] | None = None, seed: int = 1,
+         **opts_over: Any):
     cfg = load_config(None, cfg_over or {})
-    opts = DemoOptions(mismatch="paper", seed=seed, max_sim_s=40.0)
+    opts = DemoOptions(mismatch="paper", seed=seed, max_sim_s=40.0, **opts_over)
     sim = build_sim(opts)
     if plant_over:
         from sitl.sim import Simulation
@@ -96,6 +97,22 @@ def test_no_thrust_cut_before_contact_and_a_slow_touchdown(case):
     from companion.touchdown import worst_case_delay_s
     delay = worst_case_delay_s(run.cfg.touchdown, run.cfg.controller.vehicle.mass_kg)
     assert t_cut - truth["touchdown_time_s"] <= delay + 0.01, (t_cut - truth["touchdown_time_s"], delay)
+
+
+@pytest.mark.parametrize("seed", [1, 4])
+def test_fast_paths_quiet_sinking_through_the_band_in_gusts(seed):
+    # the gear typed 10 cm too long: the vehicle sinks through the +-fast_height_m band around the
+    # planned touchdown height 10 cm above the real ground, in wind and gusts; neither fast path
+    # (impulse, hard impact) may fire there, and the cut waits for the real contact
+    run, res, rec = _fly({"gear": {"height_m": 0.22}}, seed=seed, wind_m_s=2.0, gust_m_s=0.5)
+    assert res.mission.ok, res.mission.reason
+    truth = res.truth
+    diags = [f for _t, f in rec.topic("/control/diag") if "td_contact" in f]
+    assert diags
+    fast = [f for f in diags if f["td_impulse"] == 1.0 or f["td_reason"] in (4.0, 5.0)]
+    assert not fast, fast[:3]
+    assert _first_cut_s(run) >= truth["touchdown_time_s"]
+    assert truth["normal_speed_mps"] <= 0.4
 
 
 def test_no_ground_within_the_bound_holds_instead_of_falling():
