@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from companion.config import load_config
-from companion.demo import DemoOptions, LockstepRun, build_sim
+from harness.lockstep import DemoOptions, LockstepRun, build_sim
 
 TD_KEYS = ("td_stopped", "td_pushed", "td_supported", "td_contact", "td_reason", "td_sink_hold")
 
