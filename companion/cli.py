@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import logging
 import os
 import signal
@@ -134,6 +135,7 @@ def command_plugins() -> list[Callable[[Any], None]]:
 # ---------------------------------------------------------------------------- fly
 async def _fly(args: argparse.Namespace) -> int:
     from companion.clock import MonotonicClock
+    from companion.link.budget import budget_for_config
     from companion.link.factory import open_link
     from companion.mission import Mission, param_preflight
 
@@ -151,13 +153,19 @@ async def _fly(args: argparse.Namespace) -> int:
                                                   backend=cfg.link.backend)
         if cfg.link.backend == "pymavlink":
             signing_kw["lock_peer"] = cfg.link.lock_peer
+    budget = budget_for_config(cfg, signed="signing" in signing_kw)
+    if not budget.ok:
+        print(f"companion fly: link budget: {budget.reason}", file=sys.stderr)
+        return EXIT_USAGE
+    print(budget.summary(), file=sys.stderr)
     live = open_live(args)
     rec = open_recorder(args.log, cfg, live=live, metadata={
         "command": "fly", "url": cfg.link.url, "backend": cfg.link.backend,
         "slope_roll_deg": cfg.slope.roll_deg, "slope_pitch_deg": cfg.slope.pitch_deg,
         "takeover": args.takeover, "rc_enabled": not args.no_rc})
+    rec.metadata("link_budget", {"summary": budget.summary(), "json": json.dumps(budget.to_dict())})
     link = open_link(cfg.link.url, backend=cfg.link.backend, clock=clock,
-                     sysid=cfg.link.sysid, compid=cfg.link.compid,
+                     sysid=cfg.link.sysid, compid=cfg.link.compid, stream_rates=budget.stream_rates,
                      heartbeat_timeout_s=cfg.link.heartbeat_timeout_s, **signing_kw)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()

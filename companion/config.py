@@ -43,6 +43,9 @@ class LinkConfig:
     require_signing: bool = True               # with --signing-key: drop unsigned/wrongly signed/replayed input
                                                # (PX4's unsigned whitelist excepted); False: accept, still sign
     lock_peer: bool = True                     # udpin + signing: talk only to the first validly signed sender
+    budget_baud: int = 0                       # baud the link budget assumes for a non-serial URL (0: no limit; serial URLs: their own)
+    mav_rate_bytes_s: float = 0.0              # PX4 MAV_x_RATE of that port, bytes/s (0: baud/20, as PX4)
+    budget_margin: float = 0.8                 # fraction of each direction's bytes/s the streams may fill
 
     def __post_init__(self) -> None:
         if self.backend not in ("pymavlink", "mavsdk"):
@@ -55,6 +58,9 @@ class LinkConfig:
             _check_range("link", self, n, 1.0, 1000.0)
         _check_range("link", self, "connect_timeout_s", 0.1, 600.0)
         _check_range("link", self, "heartbeat_timeout_s", 0.5, 30.0)
+        _check_range("link", self, "budget_baud", 0, 20_000_000)
+        _check_range("link", self, "mav_rate_bytes_s", 0.0, 10_000_000.0)
+        _check_range("link", self, "budget_margin", 0.05, 1.0)
 
 
 @dataclass(frozen=True)

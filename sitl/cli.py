@@ -1,4 +1,4 @@
-"""sitl: a PX4-like quadrotor SITL (plant + autopilot) on PX4 SITL's UDP ports.
+"""sitl: a PX4-like quadrotor SITL (plant + autopilot) on PX4 SITL's UDP ports (or a serial device).
 
 The Onboard/API link sends from UDP 14580 to 127.0.0.1:14540 (MAVSDK ``udpin://0.0.0.0:14540``,
 pymavlink ``udpin:0.0.0.0:14540``), the GCS link from 18570 to 127.0.0.1:14550; both answer whoever
@@ -60,6 +60,16 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--gcs-port", type=int, default=14550, help="remote port of the GCS link")
     n.add_argument("--gcs-local-port", type=int, default=18570, help="local port of the GCS link")
     n.add_argument("--no-gcs", action="store_true", help="no GCS link")
+    n.add_argument("--serial", metavar="PATH[:BAUD]",
+                   help="serve the Onboard/API link on this serial device instead of UDP (baud "
+                        "default 921600); 'pty[:BAUD]' creates a pty pair and prints the companion's "
+                        "end ('serial: /dev/pts/N'). Bytes are paced at the baud rate (10 bits a byte)")
+    n.add_argument("--serial-mav-rate", type=float, default=0.0, metavar="B/S",
+                   help="PX4 MAV_x_RATE of the serial link, bytes/s (0: baud/20, as PX4)")
+    n.add_argument("--serial-ber", type=float, default=0.0, metavar="RATE",
+                   help="bit error rate of the serial line, both directions (e.g. 1e-5)")
+    n.add_argument("--serial-txbuf", type=int, default=3000, metavar="BYTES",
+                   help="UART TX buffer: a frame that does not fit is dropped, as PX4 does")
     s = ap.add_argument_group("MAVLink signing (PX4 MAV_SIGN_CFG)")
     s.add_argument("--signing-key", metavar="FILE",
                    help="32-byte secret as 64 hex digits (file mode 600): sign every frame and drop "
@@ -92,9 +102,10 @@ def _jsonable(x: Any) -> Any:
     return x
 
 
-def write_result(path: str, sim) -> None:
-    """Write ``sim.result()`` as JSON (NaN -> null), atomically (temp file + rename)."""
-    data = _jsonable(sim.result())
+def write_result(path: str, sim, extra: dict[str, Any] | None = None) -> None:
+    """Write ``sim.result()`` (plus ``extra`` keys) as JSON (NaN -> null), atomically (temp file +
+    rename)."""
+    data = _jsonable({**sim.result(), **(extra or {})})
     tmp = f"{path}.tmp{os.getpid()}"
     with open(tmp, "w", encoding="utf-8") as fh:
         json.dump(data, fh, indent=2, sort_keys=True)
@@ -125,11 +136,27 @@ def _make_sim(args):
                                 signing_clock="wall"))
 
 
-async def _serve(sim, args) -> None:
+def _serial_spec(args):
+    """The --serial* options as a SerialSpec, or None without --serial (ValueError if malformed)."""
+    if not args.serial:
+        return None
+    from sitl.serial_link import parse_serial_spec
+
+    if not 0.0 <= args.serial_ber < 0.5:
+        raise ValueError(f"--serial-ber {args.serial_ber}: expected 0 <= rate < 0.5")
+    if args.serial_txbuf < 300:
+        raise ValueError(f"--serial-txbuf {args.serial_txbuf}: expected >= 300 bytes (one frame)")
+    return parse_serial_spec(args.serial, mav_rate_bytes_s=args.serial_mav_rate, ber=args.serial_ber,
+                             tx_buffer_bytes=args.serial_txbuf, seed=args.seed)
+
+
+async def _serve(sim, args, serial_out: dict[str, Any]) -> None:
     from sitl.udp import LinkSpec, UdpServer
 
     i = args.instance
-    links = [LinkSpec("default", args.offboard_local_port + i, args.offboard_port + i, "onboard")]
+    spec = _serial_spec(args)
+    links = [] if spec else [LinkSpec("default", args.offboard_local_port + i, args.offboard_port + i,
+                                      "onboard")]
     if not args.no_gcs:
         links.append(LinkSpec("gcs", args.gcs_local_port + i, args.gcs_port + i, "normal"))
     server = UdpServer(sim, links, bind_host=args.bind, remote_host=args.remote_host,
@@ -153,11 +180,21 @@ async def _serve(sim, args) -> None:
             loop.add_signal_handler(sig, on_signal, sig.name)
         except (NotImplementedError, RuntimeError):  # not the main thread / platform
             pass
+    serial = None
     try:
         async with server:
+            if spec is not None:
+                from sitl.serial_link import SerialLink
+
+                serial = SerialLink(spec, sim.ports["default"])
+                print(f"serial: {serial.open(loop)}", flush=True)
+                server.after_steps.append(serial.pump)
+                serial_out["link"] = serial
             log.info("sitl running (speed %.3g, start %s)", args.speed, args.start)
             await server.run(duration_s=args.duration)
     finally:
+        if serial is not None:
+            serial.close()
         for sig in (signal.SIGINT, signal.SIGTERM):
             try:
                 loop.remove_signal_handler(sig)
@@ -174,24 +211,34 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError) as exc:
         print(f"sitl: {exc}", file=sys.stderr)
         return 2
+    serial_out: dict[str, Any] = {}
+
+    def extra() -> dict[str, Any]:
+        link = serial_out.get("link")
+        return {"serial": link.stats()} if link is not None else {}
     if args.result:
-        sim.on_touchdown(lambda s: write_result(args.result, s))
+        sim.on_touchdown(lambda s: write_result(args.result, s, extra()))
     code = 0
     try:
-        asyncio.run(_serve(sim, args))
+        asyncio.run(_serve(sim, args, serial_out))
+    except ValueError as exc:
+        print(f"sitl: {exc}", file=sys.stderr)
+        code = 2
     except OSError as exc:
-        print(f"sitl: cannot open the UDP links: {exc}", file=sys.stderr)
+        print(f"sitl: cannot open the links: {exc}", file=sys.stderr)
         code = 1
     except (KeyboardInterrupt, asyncio.CancelledError):
         code = 130
     finally:
         if args.result:
             try:
-                write_result(args.result, sim)
+                write_result(args.result, sim, extra())
             except OSError as exc:
                 print(f"sitl: cannot write {args.result}: {exc}", file=sys.stderr)
                 code = code or 1
     res = sim.result()
     print(f"sitl: t={sim.t_s:.2f} s mode={res['mode']} armed={res['armed']} "
           f"landed_state={res['landed_state_name']} landed_ok={res['landed_ok']}")
+    if serial_out.get("link") is not None:
+        print(f"sitl: serial {json.dumps(serial_out['link'].stats(), sort_keys=True)}")
     return code

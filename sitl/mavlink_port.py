@@ -32,6 +32,7 @@ MAX_RX_CHUNKS = 8192  # byte chunks queued per port before the oldest are droppe
 _DECODER = FrameDecoder(mavlink)  # fast path for chunks of whole, valid frames (pymavlink's result)
 
 _MSG_ID = attrgetter("msg_id")
+_HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 
 
 class _Stream:
@@ -86,6 +87,9 @@ class Port:
         self._param_queue: collections.deque[int] = collections.deque()
         self.peer: tuple[int, int] | None = None  # (sysid, compid) of the last HEARTBEAT seen
         self.stats = collections.Counter()
+        # PX4's Mavlink::_rate_mult: every stream but HEARTBEAT runs at interval / rate_mult; a
+        # rate-limited front end (sitl.serial_link) lowers it when the streams exceed MAV_x_RATE
+        self.rate_mult = 1.0
 
     # --- public API --------------------------------------------------------------------------
     def write(self, data: bytes, source: Any = None) -> None:
@@ -110,6 +114,10 @@ class Port:
     def stream_rate_hz(self, msg_id: int) -> float:
         st = self._streams.get(msg_id)
         return 0.0 if st is None or st.interval_us <= 0 else 1e6 / st.interval_us
+
+    def stream_intervals_us(self) -> dict[int, int]:
+        """msg id -> configured interval (us) of every active stream (before ``rate_mult``)."""
+        return {st.msg_id: st.interval_us for st in self._active}
 
     # --- internals -----------------------------------------------------------------------------
     def _configure(self, msg_id: int, hz: float, now_us: int) -> None:
@@ -253,9 +261,12 @@ class Port:
                     msg = b() if b is not None else None
                     if msg is not None:
                         self.send(msg)
-            st.due_us += st.interval_us
+            iv = st.interval_us
+            if self.rate_mult < 1.0 and mid != _HEARTBEAT:  # PX4 never slows its const-rate stream
+                iv = int(iv / self.rate_mult)
+            st.due_us += iv
             if st.due_us <= now_us:
-                st.due_us = now_us + st.interval_us
+                st.due_us = now_us + iv
             heappush(sched, (st.due_us, mid, st))
         if self._schedule is not sched:  # streams reconfigured from inside a receiver
             self._rebuild_schedule()

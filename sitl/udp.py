@@ -22,7 +22,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import socket
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 __all__ = ["LinkSpec", "DEFAULT_LINKS", "UdpLink", "UdpServer", "MAX_LAG_S", "RCVBUF_BYTES"]
@@ -124,6 +124,7 @@ class UdpServer:
         self.speed = float(speed)
         self.links: list[UdpLink] = []
         self.overruns = 0
+        self.after_steps: list[Callable[[], None]] = []  # run after every batch of physics steps
         self._stop = asyncio.Event()
 
     async def start(self) -> None:
@@ -189,6 +190,8 @@ class UdpServer:
             while sim.t_s + 0.5 * dt <= target and n < _MAX_BATCH_STEPS:
                 sim.step()
                 n += 1
+            for fn in self.after_steps:
+                fn()
             next_wall = wall0 + (sim.t_s + dt - sim0) / speed
             delay = next_wall - loop.time()
             await asyncio.sleep(delay if delay > 0 else 0)

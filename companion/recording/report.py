@@ -462,6 +462,22 @@ def _cell(v: Any, scale: float = 1.0) -> str:
     return s if len(s) <= 120 else s[:117] + "..."
 
 
+def _link_budget_section(meta: dict[str, str] | None) -> list[str]:
+    """The ``link_budget`` metadata (written by ``companion fly``) as a summary line and a table."""
+    if not meta:
+        return []
+    out = ["", "## Link budget", "", meta.get("summary", "")]
+    try:
+        rows = json.loads(meta["json"])["rows"]
+    except (KeyError, ValueError, TypeError):
+        return out
+    out += ["", "| direction | message | Hz | frame bytes | bytes/s | note |", "|---|---|---:|---:|---:|---|"]
+    for r in rows:
+        out.append(f"| {_cell(r.get('dir'))} | {_cell(r.get('name'))} | {_cell(r.get('hz'))} | "
+                   f"{_cell(r.get('frame_bytes'))} | {_cell(r.get('bytes_s'))} | {_cell(r.get('note'))} |")
+    return out
+
+
 def _summary(run: RecordedRun, metrics: dict[str, Any], figures: list[Path],
              replay_line: str | None) -> str:
     out: list[str] = [f"# Flight report: {run.path.name}", ""]
@@ -498,6 +514,7 @@ def _summary(run: RecordedRun, metrics: dict[str, Any], figures: list[Path],
         for name, values in truth_meta.items():
             for k, v in values.items():
                 out.append(f"| {name}.{k} | {_cell(v)} |")
+    out += _link_budget_section(run.metadata.get("link_budget"))
     if replay_line:
         out += ["", "## Replay check", "", replay_line]
     states = run.messages("/mission/state")
