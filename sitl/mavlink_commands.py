@@ -26,6 +26,13 @@ __all__ = ["MavlinkCommands"]
 log = logging.getLogger("sitl.mavlink_endpoint")  # the endpoint's logger: one name for its records
 
 M = mavlink
+#: Onboard-link streams of PX4 (mavlink_main.cpp configure_streams_to_default) that the SITL has no
+#: data for: PX4 accepts SET_MESSAGE_INTERVAL for them, so the SITL accepts switching them off
+_PX4_STREAMS_WITHOUT_DATA = frozenset({
+    M.MAVLINK_MSG_ID_SCALED_PRESSURE, M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, M.MAVLINK_MSG_ID_RC_CHANNELS,
+    M.MAVLINK_MSG_ID_TIMESYNC, M.MAVLINK_MSG_ID_ESTIMATOR_STATUS, M.MAVLINK_MSG_ID_WIND_COV,
+    M.MAVLINK_MSG_ID_VIBRATION,
+})
 _NAN = math.nan
 
 
@@ -152,6 +159,9 @@ class MavlinkCommands:
         if not given[0]:
             return MavResult.FAILED
         mid = int(round(p[0]))
+        if mid not in self._builders and mid in _PX4_STREAMS_WITHOUT_DATA and given[1] and p[1] < -1e-5:
+            # PX4 has the stream but the SITL publishes no data for it: switching it off is a no-op
+            return MavResult.ACCEPTED
         if mid == M.MAVLINK_MSG_ID_HEARTBEAT or mid not in self._builders or \
                 mid == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return MavResult.FAILED

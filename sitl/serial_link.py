@@ -10,7 +10,10 @@ fast as both ends read, so the line itself is modelled here, per direction (:cla
   @002d0ab4); PX4's send budget ``MAV_x_RATE`` (0: baud / 20, ``Mavlink::task_main``) slows the
   streams through :attr:`sitl.mavlink_port.Port.rate_mult` as ``Mavlink::update_rate_mult()``
   does: ``(MAV_x_RATE - HEARTBEAT bytes/s) / other streams' bytes/s``, clamped to [0.05, 1], at 10 Hz;
-- companion -> PX4: bytes beyond the RX buffer are lost (a UART overrun) and counted;
+- bytes the other end does not take (nobody has the pty open, or its reader is starved and the
+  pty buffer is full) are lost, as on a wire, and counted (``tx.unread_bytes``);
+- companion -> PX4: the companion's bytes also leave at the baud rate: the SITL stops reading the
+  device while :data:`RX_BUFFER_BYTES` wait, so its writes back up as behind a real UART;
 - a bit error rate flips random bits in both directions; each corrupted frame (or received chunk)
   is counted, so a test can compare it with the frames the receiver's CRC rejected.
 
@@ -40,7 +43,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_BAUD = 921600             # SER_TEL2_BAUD default
 DEFAULT_TX_BUFFER_BYTES = 3000    # UART TX buffer (assumed; NuttX boards set 1-3 kB per serial port)
-RX_BUFFER_BYTES = 3000
+RX_BUFFER_BYTES = 4096           # the companion's side: Linux serial drivers buffer a page of TX
 _HEARTBEAT = 0
 _RATE_UPDATE_S = 0.1              # update_rate_mult() recomputes the stream bytes/s at 10 Hz
 _MAX_CREDIT_S = 0.01              # an idle line does not save up more than this much wire time
@@ -165,14 +168,6 @@ class UartLine:
         self.stats["bytes"] += n
         return bytes(out)
 
-    def unread(self, data: bytes) -> None:
-        """Put back bytes the device did not accept (a full pty): they go first next time."""
-        if data:
-            self._queue.appendleft(data)
-            self._queued += len(data)
-            self._credit += len(data)
-            self.stats["bytes"] -= len(data)
-
 
 def _open_device(spec: SerialSpec) -> tuple[int, int | None, str]:
     """(fd we serve, fd we hold open or None, the companion's device path)."""
@@ -215,23 +210,36 @@ class SerialLink:
         self.device = ""
         self._loop = None
         self._next_rate_update = 0.0
+        self._reading = False
         self.write_errors = 0
 
     def open(self, loop) -> str:
         self.fd, self._hold, self.device = _open_device(self.spec)
         self._loop = loop
-        loop.add_reader(self.fd, self._on_readable)
+        self._set_reading(True)
         self.port.set_receiver(self._on_frame)
         log.info("link default: serial %s at %d baud (PX4 send budget %.0f B/s, BER %g)", self.device,
                  self.spec.baud, self.spec.datarate_bytes_s, self.spec.ber)
         return self.device
 
+    def _set_reading(self, on: bool) -> None:
+        if on != self._reading and self._loop is not None and self.fd is not None:
+            if on:
+                self._loop.add_reader(self.fd, self._on_readable)
+            else:
+                self._loop.remove_reader(self.fd)
+            self._reading = on
+
     def _on_frame(self, frame: bytes) -> None:
         self.tx.offer(frame, whole=True)
 
     def _on_readable(self) -> None:
+        free = self.rx.capacity - self.rx.queued
+        if free <= 0:
+            self._set_reading(False)   # back-pressure: resumed by pump() once the line drained
+            return
         try:
-            data = os.read(self.fd, 4096)
+            data = os.read(self.fd, free)
         except BlockingIOError:
             return
         except OSError as exc:  # EIO: the other end of a device went away
@@ -249,6 +257,8 @@ class SerialLink:
         data = self.rx.take(now)
         if data:
             self.port.write(data, None)   # a byte stream: frames may span reads
+        if not self._reading and self.rx.queued < self.rx.capacity:
+            self._set_reading(True)
         out = self.tx.take(now)
         if out and self.fd is not None:
             try:
@@ -257,8 +267,9 @@ class SerialLink:
                 n = 0
             except OSError:
                 self.write_errors += 1
-                n = len(out)
-            self.tx.unread(out[n:])
+                n = 0
+            if n < len(out):
+                self.tx.stats["unread_bytes"] += len(out) - n
 
     def stats(self) -> dict[str, Any]:
         return {"device": self.device, "baud": self.spec.baud,
@@ -267,8 +278,7 @@ class SerialLink:
                 "tx": dict(self.tx.stats), "rx": dict(self.rx.stats), "write_errors": self.write_errors}
 
     def close(self) -> None:
-        if self._loop is not None and self.fd is not None:
-            self._loop.remove_reader(self.fd)
+        self._set_reading(False)
         self.port.set_receiver(None)
         for fd in (self.fd, self._hold):
             if fd is not None:
