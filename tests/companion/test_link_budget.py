@@ -95,3 +95,11 @@ def test_config_keys_are_validated():
         LinkConfig(budget_margin=1.5)
     with pytest.raises(ConfigError, match="link.mav_rate_bytes_s"):
         LinkConfig(mav_rate_bytes_s=-1.0)
+
+
+def test_fly_refuses_a_57600_radio_before_it_opens_the_port(capsys):
+    from companion.cli import main
+    rc = main(["fly", "--takeover", "--connect", "serial:///dev/nonexistent-radio:57600"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert err[-1].startswith("companion fly: link budget: 57600 baud cannot carry a safe landing: ")
