@@ -474,7 +474,7 @@ def _link_budget_section(meta: dict[str, str] | None) -> list[str]:
     out += ["", "| direction | message | Hz | frame bytes | bytes/s | note |", "|---|---|---:|---:|---:|---|"]
     for r in rows:
         out.append(f"| {_cell(r.get('dir'))} | {_cell(r.get('name'))} | {_cell(r.get('hz'))} | "
-                   f"{_cell(r.get('frame_bytes'))} | {_cell(r.get('bytes_s'))} | {_cell(r.get('note'))} |")
+                   f"{_cell(r.get('frame_bytes'))} | {float(r.get('bytes_s', 0)):.0f} | {_cell(r.get('note'))} |")
     return out
 
 

@@ -103,3 +103,12 @@ def test_fly_refuses_a_57600_radio_before_it_opens_the_port(capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2
     assert err[-1].startswith("companion fly: link budget: 57600 baud cannot carry a safe landing: ")
+
+
+def test_report_shows_the_logged_budget():
+    from companion.recording.report import _link_budget_section
+    b = _budget(460800)
+    lines = _link_budget_section({"summary": b.summary(), "json": json.dumps(b.to_dict())})
+    assert lines[1] == "## Link budget" and lines[3] == b.summary()
+    assert "| up | SET_ATTITUDE_TARGET | 250 | 51 | 12750 | at the loop rate |" in lines
+    assert _link_budget_section(None) == []
