@@ -108,11 +108,13 @@ class MissionConfig:
     reposition_tolerance_m: float = 0.15       # full mission: "above the landing point" within this
     offboard_ack_timeout_s: float = 2.0
     plan_lead_s: float = 0.25                  # the landing plan is solved this long before t0 (off the tick)
+    max_plan_lead_s: float = 2.0               # s: a re-plan after a late solve may lead by at most this
     plan_worker: str = "process"               # real time: solve it in a worker "process", a "thread", or "inline"
 
     def __post_init__(self) -> None:
         _check_range("mission", self, "prestream_s", 1.0, 10.0)
         _check_range("mission", self, "plan_lead_s", 0.0, 2.0)
+        _check_range("mission", self, "max_plan_lead_s", 0.0, 10.0)
         if self.plan_worker not in ("process", "thread", "inline"):
             raise ConfigError(f"mission.plan_worker = {self.plan_worker!r}: expected 'process', 'thread' or 'inline'")
         _check_range("mission", self, "settle_s", 0.0, 3600.0)

@@ -53,6 +53,22 @@ async def _in_thread(fn: Any) -> Any:
         sys.setswitchinterval(old)
 
 
+PLAN_ATTEMPTS = 3
+
+
+def next_plan_lead(lead_s: float, solve_s: float, attempt: int, max_lead_s: float) -> float | None:
+    """Lead for the next landing-plan request after a solve of ``solve_s`` finished after its t0.
+
+    The next request leaves twice the measured solve time (a loaded machine is rarely faster on the
+    next try), never less than before; None when the attempts are used up or the lead needed
+    exceeds ``max_lead_s`` (the filters' snapshot would be too old to land from).
+    """
+    if attempt >= PLAN_ATTEMPTS:
+        return None
+    lead = max(lead_s, 2.0 * solve_s)
+    return lead if lead <= max_lead_s else None
+
+
 async def param_preflight(mission: "Mission") -> None:
     """Refuse to fly when PX4 parameters the controller relies on have unsafe values."""
     from companion.params_tool import expected_for_preflight, preflight_param_check
@@ -329,29 +345,36 @@ class Mission:
         runs in the plan worker process (or a thread, ``mission.plan_worker``) in real time, so no
         tick waits for it, and in the calling task in lockstep (simulated time stands still
         meanwhile). ``land`` installs the plan just after the first tick at or after t0. A solve
-        that finishes after t0 is re-requested once with the same lead, then once with lead 0 (the
-        plan then starts late, by the solve's time).
+        that finishes after t0 is re-requested with a lead that covers the solve it just measured
+        (:func:`next_plan_lead`); a plan is never installed late (its reference would already be
+        descending from a state the vehicle left): after three late solves the landing is aborted.
         """
         period_s = self.cfg.loop.period_ns * 1e-9
-        for attempt in range(3):
+        for attempt in range(1, PLAN_ATTEMPTS + 1):
             await self._command_after_tick("plan", lead_s=lead_s)
             if self.core.phase is Phase.ABORTED:
                 raise FailsafeError(self.core.fault or "landing plan failed")
             req = self.core.plan_request
             t0_ns = int(round(req.t0_s * 1e9))
+            start_ns = self.clock.now_ns()
             try:
                 await self._solve_plan(req)
             except (ValueError, ArithmeticError):
                 pass    # "land" solves again and reports the failure as a core fault
+            solve_s = (self.clock.now_ns() - start_ns) * 1e-9
             late_s = (self.clock.now_ns() - t0_ns) * 1e-9
             if late_s <= period_s:
                 break
-            log.warning("landing plan ready %.0f ms after its t0 (attempt %d): re-planning",
-                        late_s * 1e3, attempt + 1)
             self.rec.log("/mission/event", self.clock.now_ns(),
-                         {"event": "plan_late", "late_s": late_s, "attempt": attempt + 1})
-            if attempt == 1:
-                lead_s = 0.0        # last try: plan and install on this tick, whatever it costs
+                         {"event": "plan_late", "late_s": late_s, "solve_s": solve_s, "attempt": attempt})
+            nxt = next_plan_lead(lead_s, solve_s, attempt, self.cfg.mission.max_plan_lead_s)
+            if nxt is None:
+                raise FailsafeError(f"landing plan late: ready {late_s * 1e3:.0f} ms after its t0 in "
+                                    f"{attempt} attempts (last solve {solve_s:.2f} s; is the CPU "
+                                    f"overloaded?)")
+            log.warning("landing plan ready %.0f ms after its t0 (solve %.0f ms, attempt %d): "
+                        "re-planning with %.0f ms of lead", late_s * 1e3, solve_s * 1e3, attempt, nxt * 1e3)
+            lead_s = nxt
         self._raise_if_failed()
         while self.clock.now_ns() < t0_ns:
             self._raise_if_failed()
