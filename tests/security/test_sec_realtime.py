@@ -26,7 +26,12 @@ SAFE = {"landed", "landing", "holding"}
 @pytest.mark.slow
 def test_companion_killed_mid_landing_px4_lands_and_the_log_is_readable(tmp_path):
     key = write_key(tmp_path / "key.hex")
-    r = run_realtime(tmp_path / "run", key_file=key, kill_at=3.5, seed=1)   # t0 + 1.5 s
+    # every frame crosses the fault proxy, a Python relay in this test process: on a shared 2-core
+    # machine it stalls now and then for 0.1-0.2 s, which the 0.1 s stale-telemetry failsafe (tested
+    # in lockstep, tests/companion/test_mission_sitl.py) would take for a dead link before the kill
+    r = run_realtime(tmp_path / "run", key_file=key, kill_at=3.5, seed=1,   # t0 + 1.5 s
+                     extra_companion_args=["--set", "failsafe.stale_telemetry_s=0.3",
+                                           "--set", "estimator.max_attitude_age_s=0.3"])
     assert r.offboard_at_s is not None, r.companion_err
     if r.fault_at_s is None:     # the mission ended before the kill (a starved machine): still safe
         assert r.outcome in SAFE, (r.outcome, r.companion_err)
