@@ -23,8 +23,8 @@ from companion.clock import Clock
 from companion.config import AppConfig, to_dict
 from companion.core import FlightCore, Phase, TickResult
 from companion.errors import CommandRejected, FailsafeError, LinkError, LinkTimeout
-from companion.link.base import (PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_MAIN_AUTO,
-                                 PX4_MAIN_OFFBOARD, AutopilotLink)
+from companion.link.base import (PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_AUTO_TAKEOFF,
+                                 PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, AutopilotLink)
 from companion.loop import LoopStats, prepare_runtime, run_fixed_rate
 from companion.planning import PlanWorker, PlanWorkerError
 from companion.recording.base import NullRecorder, Recorder
@@ -53,6 +53,10 @@ async def _in_thread(fn: Any) -> Any:
 
 MAV_LANDED_STATE_ON_GROUND = 1
 MAV_LANDED_STATE_IN_AIR = 2
+MAV_LANDED_STATE_TAKEOFF = 3
+#: how long the full mission retries arming while PX4's preflight checks refuse it (after boot PX4
+#: refuses for a few seconds: "heading estimate invalid")
+ARM_RETRY_S = 15.0
 
 
 async def param_preflight(mission: "Mission") -> None:
@@ -307,8 +311,10 @@ class Mission:
             raise FailsafeError(f"offboard rejected: DO_SET_MODE answered MAV_RESULT {exc.result}") from exc
         except LinkTimeout as exc:
             raise FailsafeError(f"offboard rejected: no COMMAND_ACK ({exc})") from exc
-        await self._wait_for(self._in_offboard, cfg.mission.offboard_ack_timeout_s, "OFFBOARD in HEARTBEAT")
+        # PX4 switches before it ACKs and flies our setpoints from then on, while its HEARTBEAT (1 Hz
+        # on the API link) may show OFFBOARD up to a second later: restart the filters at the ACK
         await self._command_after_tick("rewarm")
+        await self._wait_for(self._in_offboard, cfg.mission.offboard_ack_timeout_s, "OFFBOARD in HEARTBEAT")
         self._set_state("settle", seconds=cfg.mission.settle_s)
         lead = cfg.mission.plan_lead_s
         await self._watch(max(0.0, cfg.mission.settle_s - lead))
@@ -429,16 +435,25 @@ class Mission:
         if st is not None and st.armed:
             raise FailsafeError("refusing to take off: vehicle already armed")
         await self._wait_for(lambda: self._gpi is not None, 5.0, "GLOBAL_POSITION_INT")
-        self._set_state("arming")
-        await self.link.arm()
-        await self._wait_for(lambda: self.link.status is not None and self.link.status.armed, 2.0, "armed")
+        await self._arm_for_takeoff()
         self._set_state("takeoff", height_m=m.takeoff_height_m)
         alt_amsl = self._gpi["alt"] / 1000.0 + m.takeoff_height_m
         nan = float("nan")
         await self.link.command_long(22, nan, nan, nan, nan, nan, nan, alt_amsl)   # MAV_CMD_NAV_TAKEOFF
-        await self._wait_for(lambda: (self.link.status is not None and self.link.status.main_mode == PX4_MAIN_AUTO
-                                      and self.link.status.sub_mode == PX4_AUTO_LOITER), 30.0,
-                             "take-off to finish (PX4 switches to Hold)")
+        # PX4 is in Hold before the take-off already, and reports landed_state TAKEOFF while it climbs:
+        # the take-off is over once it was seen running and PX4 is back in Hold, in the air
+        seen = {"takeoff": False}
+
+        def takeoff_done() -> bool:
+            st = self.link.status
+            if st is None:
+                return False
+            if (st.main_mode, st.sub_mode) == (PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF) or \
+                    st.landed_state == MAV_LANDED_STATE_TAKEOFF:
+                seen["takeoff"] = True
+            return (seen["takeoff"] and (st.main_mode, st.sub_mode) == (PX4_MAIN_AUTO, PX4_AUTO_LOITER)
+                    and st.landed_state in (MAV_LANDED_STATE_IN_AIR, 0))
+        await self._wait_for(takeoff_done, 30.0, "take-off to finish (PX4 switches to Hold, in air)")
         if m.landing_point_ne_m is not None:
             n_lp, e_lp = m.landing_point_ne_m
             pos = self.core.estimator.pos
@@ -460,6 +475,34 @@ class Mission:
         self._set_state("hover_before_takeover")
         await self._sleep(2.0)
         await self._wait_for(lambda: self.core.estimator.ready(), 5.0, "an estimate above the slope")
+
+    async def _arm_for_takeoff(self) -> None:
+        """Arm from a mode that can arm, retrying while PX4's preflight checks refuse.
+
+        After a landing in OFFBOARD PX4 disarms and stays in OFFBOARD, where it refuses to arm:
+        Hold (AUTO.LOITER) is selected first. Right after boot PX4 refuses for a few seconds
+        until its heading estimate is valid: the arm command is repeated for ``ARM_RETRY_S``.
+        """
+        st = self.link.status
+        if st is not None and st.main_mode == PX4_MAIN_OFFBOARD:
+            self._set_state("select_hold", note="PX4 does not arm in OFFBOARD")
+            await self.link.set_px4_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER)
+            await self._wait_for(lambda: self.link.status is not None
+                                 and self.link.status.main_mode != PX4_MAIN_OFFBOARD, 3.0,
+                                 "Hold in HEARTBEAT before arming")
+        self._set_state("arming")
+        deadline = self.clock.now_ns() + int(ARM_RETRY_S * 1e9)
+        while True:
+            try:
+                await self.link.arm()
+                break
+            except CommandRejected as exc:
+                if self.clock.now_ns() >= deadline:
+                    raise
+                log.warning("arming refused (MAV_RESULT %s): retrying", exc.result)
+                self._raise_if_failed()
+                await self._sleep(1.0)
+        await self._wait_for(lambda: self.link.status is not None and self.link.status.armed, 2.0, "armed")
 
     async def _hand_over(self, reason: str) -> None:
         """Give the vehicle to PX4 (Hold, or Land) if it is in the air and we are flying it.

@@ -364,6 +364,7 @@ def test_shipped_component_files_merge_without_conflict_into_the_all_file():
 def test_shipped_px4_main_link_file_uses_the_new_names_and_merges():
     main = {e.name: e.value for e in parse_params_file(FIRMWARE / MAIN_FILE)}
     old = {e.name: e.value for e in parse_params_file(FIRMWARE / "companion_link.params")}
+    old.update({e.name: e.value for e in parse_params_file(FIRMWARE / "hardware_telem2.params")})
     assert main["SER_TEL2_PROTO"] == 1 and main["SER_TEL1_PROTO"] == 1
     assert not any(n.endswith("_CONFIG") for n in main)
     assert not any(n.endswith("_PROTO") for n in old)
@@ -735,7 +736,8 @@ def _run_against_sitl(body, *, max_sim_s=120.0, param_overrides=None):
 
 @needs_sitl
 def test_params_tool_sitl_e2e_apply_then_check_through_the_real_link():
-    entries = list(load_params_files([FIRMWARE / ALL_FILE]).values())
+    # with the hardware-only serial port file: MAV_1_CONFIG probes the byte-wise INT32 path
+    entries = list(load_params_files([FIRMWARE / ALL_FILE, FIRMWARE / "hardware_telem2.params"]).values())
 
     async def body(link, sim):
         t = 0.3   # s of simulated time per request; the SITL answers within milliseconds

@@ -1,0 +1,68 @@
+"""Fixtures for the suite against a real PX4 SITL (SIH): one fresh PX4 instance per test.
+
+PX4 is found through ``PX4_SITL_DIR`` (default: ``shared/px4-sitl`` beside the checkout); without
+it every test here is skipped with one line saying why. PX4 runs in real time
+(``PX4_SIM_SPEED_FACTOR=1``): the companion runs on the wall clock.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import px4sitl  # noqa: E402
+
+#: parameters every instance starts with (PX4_PARAM_*): the offboard-loss action the companion's
+#: preflight requires (Land, 0.5 s) and a take-off height inside the companion's start envelope
+BASE_PARAMS: dict[str, float] = {"COM_OBL_RC_ACT": 4, "COM_OF_LOSS_T": 0.5, "MIS_TAKEOFF_ALT": 1.5}
+
+
+@pytest.fixture(scope="session")
+def px4_dir() -> Path:
+    d, why = px4sitl.find_px4_dir()
+    if d is None:
+        pytest.skip(why)
+    return d
+
+
+@pytest.fixture(scope="session")
+def px4_root(px4_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return px4sitl.runnable_root(px4_dir, tmp_path_factory.mktemp("px4root"))
+
+
+def _start(px4_dir: Path, root: Path, base: Path, params: dict[str, float]) -> px4sitl.Px4:
+    px4 = px4sitl.Px4(px4_dir, root, px4sitl.free_instance(), base, params=dict(params))
+    px4.start()
+    gcs = px4.gcs()
+    try:
+        gcs.wait_ready(30.0)
+    except TimeoutError:
+        px4.stop()
+        raise AssertionError("PX4 did not come up:\n" + px4.output()[-3000:]) from None
+    finally:
+        gcs.close()
+    return px4
+
+
+@pytest.fixture
+def px4(px4_dir: Path, px4_root: Path, tmp_path: Path) -> Iterator[px4sitl.Px4]:
+    """A fresh PX4 instance with :data:`BASE_PARAMS`, heartbeat seen; stopped afterwards."""
+    inst = _start(px4_dir, px4_root, tmp_path, BASE_PARAMS)
+    try:
+        yield inst
+    finally:
+        inst.stop()
+
+
+@pytest.fixture
+def px4_defaults(px4_dir: Path, px4_root: Path, tmp_path: Path) -> Iterator[px4sitl.Px4]:
+    """A fresh PX4 instance with the airframe's own parameters only (for params check/apply)."""
+    inst = _start(px4_dir, px4_root, tmp_path, {})
+    try:
+        yield inst
+    finally:
+        inst.stop()
