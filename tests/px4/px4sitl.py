@@ -29,7 +29,7 @@ PY = os.environ.get("COMPANION_PYTHON", "/work/main/.venv/bin/python")
 PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF, PX4_AUTO_LOITER, PX4_AUTO_LAND = 4, 2, 3, 6
 PX4_MAIN_OFFBOARD = 6
 #: vehicle_status.nav_state values (PX4 msg/VehicleStatus.msg)
-NAV_STATE_AUTO_LOITER, NAV_STATE_AUTO_LAND, NAV_STATE_OFFBOARD = 4, 18, 14
+NAV_STATE_AUTO_LOITER, NAV_STATE_AUTO_LAND, NAV_STATE_OFFBOARD, NAV_STATE_AUTO_TAKEOFF = 4, 18, 14, 17
 
 
 def _checkout_roots() -> list[Path]:
@@ -115,6 +115,7 @@ class Px4:
     params: dict[str, float] = field(default_factory=dict)
     proc: subprocess.Popen | None = None
     out_path: Path | None = None
+    _gcs: "Gcs | None" = None
 
     @property
     def api_port(self) -> int:       # the companion binds this (PX4 sends to it)
@@ -148,6 +149,9 @@ class Px4:
 
     def stop(self) -> None:
         """SIGTERM the launcher (it stops px4), wait, then kill its process group."""
+        if self._gcs is not None:
+            self._gcs.conn.close()
+            self._gcs = None
         p = self.proc
         if p is None or p.poll() is not None:
             return
@@ -162,8 +166,12 @@ class Px4:
         return sorted(Path(f) for f in glob.glob(str(self.workdir_base / f"px4_sih_i{self.instance}_*"
                                                      / "log" / "*" / "*.ulg")))
 
-    def gcs(self, sysid: int = 255) -> "Gcs":
-        return Gcs(self, sysid)
+    def gcs(self) -> "Gcs":
+        """The instance's one ground station: PX4's UDP link keeps sending to the first client
+        address it heard from, so every test step talks through the same socket."""
+        if self._gcs is None:
+            self._gcs = Gcs(self)
+        return self._gcs
 
 
 class Gcs:
@@ -178,7 +186,7 @@ class Gcs:
         self.texts: list[str] = []
 
     def close(self) -> None:
-        self.conn.close()
+        """Nothing: the socket lives as long as the instance (:meth:`Px4.gcs`)."""
 
     def _beat(self) -> None:
         self.conn.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE)
@@ -353,6 +361,13 @@ def first_time(ulog: Any, name: str, fieldname: str, value: int) -> float | None
     return None
 
 
+#: telemetry-age limits for a shared CI machine: PX4 runs in real time next to other jobs, and the
+#: companion's MCAP shows 100-200 ms gaps in ATTITUDE (nominal 250 Hz) under a load of ~10 on 2
+#: cores, which the defaults (0.1 s stale, 0.05 s attitude age) treat as a telemetry fault
+LOADED_MACHINE = ("--set", "failsafe.stale_telemetry_s=0.3", "--set", "estimator.max_attitude_age_s=0.3",
+                  "--set", "estimator.max_position_age_s=0.5")
+
+
 class Companion:
     """``companion fly`` as a user runs it, its stderr (INFO log) read line by line."""
 
@@ -361,7 +376,8 @@ class Companion:
         import threading
         cmd = companion_cmd("fly", "--connect", url or px4.url, "--backend", backend,
                             "--config", str(REPO / "tests" / "px4" / "sih_vehicle.toml"),
-                            "--log-level", "INFO", *(["--log", str(log)] if log else []), *args)
+                            "--log-level", "INFO", *(["--log", str(log)] if log else []),
+                            *LOADED_MACHINE, *args)
         self.proc = subprocess.Popen(cmd, env=companion_env(), stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True, cwd=str(REPO))
         self.lines: list[str] = []
@@ -371,10 +387,11 @@ class Companion:
 
     def _read(self) -> None:
         assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            with self._cond:
-                self.lines.append(line.rstrip("\n"))
-                self._cond.notify_all()
+        with self.proc.stderr:
+            for line in self.proc.stderr:
+                with self._cond:
+                    self.lines.append(line.rstrip("\n"))
+                    self._cond.notify_all()
 
     def wait_state(self, state: str, timeout_s: float) -> None:
         """Wait for the mission's ``mission: <state>`` log line."""
@@ -384,18 +401,27 @@ class Companion:
             while not any(needle in ln for ln in self.lines):
                 left = end - time.monotonic()
                 if left <= 0 or self.proc.poll() is not None:
+                    self._cond.release()
+                    try:
+                        self.finish(0.1)
+                    finally:
+                        self._cond.acquire()
                     raise AssertionError(f"companion never reached {state!r}:\n" + self.text()[-3000:])
                 self._cond.wait(min(left, 0.2))
 
     def finish(self, timeout_s: float = 60.0) -> tuple[int, str, str]:
         """(exit code, stdout, stderr) once it ended (killed after ``timeout_s``)."""
         try:
-            out, _ = self.proc.communicate(timeout=timeout_s)
+            self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             self.proc.kill()
-            out, _ = self.proc.communicate()
+            self.proc.wait()
+        out = ""
+        if self.proc.stdout is not None and not self.proc.stdout.closed:
+            with self.proc.stdout:
+                out = self.proc.stdout.read()
         self._reader.join(5.0)
-        return self.proc.returncode, out or "", self.text()
+        return self.proc.returncode, out, self.text()
 
     def text(self) -> str:
         with self._cond:

@@ -1,0 +1,251 @@
+"""The companion against a real PX4 SITL (SIH): PX4's own view (its ULog) beside ours.
+
+Each test starts its own PX4 instance (conftest), runs ``companion fly`` / ``companion params`` as a
+user would, stops PX4 and reads the ULog PX4 wrote for the armed period: ground truth
+(``vehicle_local_position_groundtruth``, ``vehicle_attitude_groundtruth``), ``vehicle_status``
+and ``vehicle_land_detected``. Touchdown numbers are printed (``pytest -s``) for the README.
+"""
+
+from __future__ import annotations
+
+import signal
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+import px4sitl
+from px4sitl import (NAV_STATE_AUTO_LAND, NAV_STATE_AUTO_LOITER, NAV_STATE_AUTO_TAKEOFF, NAV_STATE_OFFBOARD, PX4_AUTO_LOITER,
+                     PX4_MAIN_AUTO, Companion, Px4)
+
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]
+
+#: bounds from PX4 SIH's ground truth over the runs of this suite (README, real PX4 section): the
+#: worst measured plus margin; our own SITL lands at ~0.15 m/s, 1-2 mrad
+MAX_TOUCHDOWN_DOWN_M_S = 1.0
+MAX_TOUCHDOWN_TILT_MRAD = 150.0
+MAX_DRIFT_M = 1.5
+ARMING_STATE_STANDBY = 1     # vehicle_status.arming_state: disarmed
+
+
+def _ulog(px4: Px4):
+    logs = px4.ulogs()
+    assert logs, "PX4 wrote no ULog:\n" + px4.output()[-2000:]
+    return px4sitl.load_ulog(logs[-1])
+
+
+def _hover(px4: Px4) -> None:
+    gcs = px4.gcs()
+    try:
+        gcs.take_off_to_hover(1.5)
+    finally:
+        gcs.close()
+
+
+def _after_offboard(ulog, states: list[tuple[float, int, int]]) -> list[int]:
+    t_off = next(t for t, n, _ in states if n == NAV_STATE_OFFBOARD)
+    return [n for t, n, _ in states if t >= t_off]
+
+
+def _landed_disarmed(ulog) -> None:
+    states = px4sitl.nav_states(ulog)
+    assert states[-1][2] == ARMING_STATE_STANDBY, f"not disarmed at the end: {states}"
+    assert px4sitl.landed_at_end(ulog), "vehicle_land_detected.landed is false at the end"
+
+
+@pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
+def test_takeover_after_our_takeoff_lands_and_disarms(px4, backend, tmp_path):
+    _hover(px4)
+    comp = Companion(px4, "--takeover", backend=backend, log=tmp_path / "fly.mcap")
+    rc, out, err = comp.finish(90.0)
+    px4.stop()
+    assert rc == 0, err[-3000:]
+    assert "landed and disarmed" in out
+    ulog = _ulog(px4)
+    _landed_disarmed(ulog)
+    states = px4sitl.nav_states(ulog)
+    t_off = next(t for t, n, _ in states if n == NAV_STATE_OFFBOARD)
+    td = px4sitl.ground_truth_touchdown(ulog, int(t_off * 1e6))
+    print("\n" + td.line(f"takeover {backend}"))
+    assert td.v_down_m_s <= MAX_TOUCHDOWN_DOWN_M_S and td.tilt_mrad <= MAX_TOUCHDOWN_TILT_MRAD
+    assert td.drift_m <= MAX_DRIFT_M
+
+
+def test_full_mission_from_the_ground(px4, tmp_path):
+    comp = Companion(px4, log=tmp_path / "fly.mcap")
+    rc, out, err = comp.finish(120.0)
+    px4.stop()
+    assert rc == 0, err[-3000:]
+    # the mission waited through PX4's landed_state TAKEOFF and its Hold afterwards
+    assert "mission: takeoff " in err and "mission: hover_before_takeover " in err
+    ulog = _ulog(px4)
+    _landed_disarmed(ulog)
+    states = px4sitl.nav_states(ulog)
+    t_off = next(t for t, n, _ in states if n == NAV_STATE_OFFBOARD)
+    t_takeoff = px4sitl.first_time(ulog, "vehicle_status", "nav_state", NAV_STATE_AUTO_TAKEOFF)
+    assert t_takeoff is not None and t_takeoff < t_off
+    td = px4sitl.ground_truth_touchdown(ulog, int(t_off * 1e6))
+    print("\n" + td.line("full mission pymavlink"))
+    assert td.v_down_m_s <= MAX_TOUCHDOWN_DOWN_M_S and td.tilt_mrad <= MAX_TOUCHDOWN_TILT_MRAD
+
+
+def _params(px4: Px4, action: str, *files: str) -> subprocess.CompletedProcess:
+    return subprocess.run(px4sitl.companion_cmd("params", action, *files, "--connect", px4.url),
+                          env=px4sitl.companion_env(), capture_output=True, text=True, timeout=120,
+                          cwd=str(px4sitl.REPO))
+
+
+def test_params_check_and_apply_with_the_shipped_files(px4_defaults):
+    all_file = "firmware_params/slope_lander_all.params"
+    before = _params(px4_defaults, "check", all_file)
+    assert before.returncode == 1 and "DIFFERENT" in before.stdout      # PX4 defaults differ
+    assert "MISSING" not in before.stdout, before.stdout                 # every name exists on PX4
+    applied = _params(px4_defaults, "apply", all_file)
+    assert applied.returncode == 0, applied.stdout + applied.stderr
+    after = _params(px4_defaults, "check", all_file)
+    assert after.returncode == 0 and "0 different/failed, 0 missing" in after.stdout, after.stdout
+    # the serial-port file is hardware only: on SITL its names are reported missing, not skipped
+    hw = _params(px4_defaults, "check", "firmware_params/hardware_telem2.params")
+    assert hw.returncode == 1 and hw.stdout.count("MISSING on vehicle") == 2, hw.stdout
+    # with the applied file PX4 still arms over MAVLink without an RC (COM_RC_IN_MODE)
+    gcs = px4_defaults.gcs()
+    try:
+        gcs.wait_ready()
+        gcs.arm(timeout_s=20.0)
+        assert gcs.command(400, 0) == 0     # disarm again
+    finally:
+        gcs.close()
+
+
+def _fly_until_landing(px4: Px4, tmp_path: Path, *args: str, url: str | None = None) -> Companion:
+    _hover(px4)
+    comp = Companion(px4, "--takeover", *args, url=url, log=tmp_path / "fly.mcap")
+    comp.wait_state("landing", 40.0)
+    return comp
+
+
+def _wait_px4(px4: Px4, pred, timeout_s: float, what: str) -> None:
+    gcs = px4.gcs()
+    try:
+        gcs.wait(pred(gcs), timeout_s, what)
+    finally:
+        gcs.close()
+
+
+def test_companion_killed_mid_landing_px4_offboard_loss_action_lands(px4, tmp_path):
+    comp = _fly_until_landing(px4, tmp_path)
+    time.sleep(0.5)
+    comp.proc.kill()
+    comp.finish(10.0)
+    _wait_px4(px4, lambda g: lambda: g.hb is not None and not g.armed, 40.0, "PX4 to land and disarm")
+    px4.stop()
+    ulog = _ulog(px4)
+    _landed_disarmed(ulog)
+    after = _after_offboard(ulog, px4sitl.nav_states(ulog))
+    # COM_OBL_RC_ACT = 4: OFFBOARD -> AUTO_LAND after COM_OF_LOSS_T
+    assert after[:2] == [NAV_STATE_OFFBOARD, NAV_STATE_AUTO_LAND], after
+
+
+def test_gcs_mode_switch_mid_landing_companion_stands_down(px4, tmp_path):
+    comp = _fly_until_landing(px4, tmp_path)
+    time.sleep(0.5)
+    gcs = px4.gcs()
+    try:
+        gcs.wait_ready()
+        assert gcs.set_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER) == 0
+        rc, out, err = comp.finish(20.0)
+        assert rc == 1, err[-2000:]
+        assert "offboard lost" in err
+        gcs.pump(1.0)
+        assert gcs.mode() == (PX4_MAIN_AUTO, PX4_AUTO_LOITER) and gcs.armed   # nobody fought the GCS
+        gcs.set_mode(PX4_MAIN_AUTO, 6)                                        # land it
+        gcs.wait(lambda: not gcs.armed, 40.0, "Land and disarm")
+    finally:
+        gcs.close()
+    px4.stop()
+    after = _after_offboard(ulog := _ulog(px4), px4sitl.nav_states(ulog))
+    assert after[:2] == [NAV_STATE_OFFBOARD, NAV_STATE_AUTO_LOITER], after
+
+
+def test_ctrl_c_mid_landing_hands_the_vehicle_to_hold(px4, tmp_path):
+    comp = _fly_until_landing(px4, tmp_path)
+    time.sleep(0.5)
+    comp.proc.send_signal(signal.SIGINT)
+    rc, out, err = comp.finish(20.0)
+    assert rc == 1, err[-2000:]
+    assert "user abort" in err and "handed_to_px4" in err
+    gcs = px4.gcs()
+    try:
+        gcs.wait(lambda: gcs.hb is not None, 5.0, "HEARTBEAT")
+        gcs.pump(1.0)
+        assert gcs.mode() == (PX4_MAIN_AUTO, PX4_AUTO_LOITER) and gcs.armed
+        gcs.set_mode(PX4_MAIN_AUTO, 6)
+        gcs.wait(lambda: not gcs.armed, 40.0, "Land and disarm")
+    finally:
+        gcs.close()
+    px4.stop()
+    after = _after_offboard(ulog := _ulog(px4), px4sitl.nav_states(ulog))
+    assert after[:2] == [NAV_STATE_OFFBOARD, NAV_STATE_AUTO_LOITER], after
+
+
+def _free_udp_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def test_stale_telemetry_mid_landing_companion_stops_px4_lands(px4, tmp_path):
+    """A 1.5 s cut of the link (companion.faultproxy between PX4 and the companion), 1 s into the
+    landing: the companion's stale-telemetry failsafe stops it, PX4's offboard loss lands."""
+    port = _free_udp_port()
+    # settle_s (2 s) + 1 s after OFFBOARD: inside the landing
+    proxy = subprocess.Popen([px4sitl.PY, "-m", "companion.faultproxy", "--listen", str(px4.api_port),
+                              "--sitl", str(14580 + px4.instance), "--companion", str(port),
+                              "--cut-after-offboard", "3.0:1.5"],
+                             env=px4sitl.companion_env(), stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL)
+    try:
+        comp = _fly_until_landing(px4, tmp_path, url=f"udpin://127.0.0.1:{port}")
+        rc, out, err = comp.finish(30.0)
+        assert rc == 1, err[-2000:]
+        assert "stale telemetry" in err, err[-2000:]
+        _wait_px4(px4, lambda g: lambda: g.hb is not None and not g.armed, 40.0, "PX4 to land and disarm")
+    finally:
+        proxy.terminate()
+        proxy.wait(10)
+    px4.stop()
+    ulog = _ulog(px4)
+    _landed_disarmed(ulog)
+    after = _after_offboard(ulog, px4sitl.nav_states(ulog))
+    assert after[1] in (NAV_STATE_AUTO_LAND, NAV_STATE_AUTO_LOITER), after
+
+
+def test_this_px4_build_signs_its_frames_with_signing_configured_off(px4):
+    """What this build does about MAVLink 2 signing: ``MAV_SIGN_CFG`` exists and is 0 (incoming
+    signatures not required: the companion's unsigned commands are accepted, see the flights
+    above), yet every frame PX4 sends carries the SIGNED flag and a 13-byte signature (link id 255)
+    with a key of its own (``<workdir>/mavlink/mavlink-signing-key.bin`` is empty at the start; an
+    all-zero key does not verify it). A companion without a key takes the frames as they are."""
+    gcs = px4.gcs()
+    gcs.wait_ready()
+    gcs.conn.mav.param_request_read_send(px4.sysid, 1, b"MAV_SIGN_CFG", -1)
+    end, value, flags, link_ids = time.monotonic() + 5.0, None, [], set()
+    while time.monotonic() < end and (value is None or len(flags) < 50):
+        m = gcs.conn.recv_match(blocking=True, timeout=0.2)
+        if m is None or m.get_srcSystem() != px4.sysid:
+            continue
+        buf = m.get_msgbuf()
+        flags.append(bool(m.get_header().incompat_flags & 1))      # MAVLINK_IFLAG_SIGNED
+        if flags[-1]:
+            link_ids.add(buf[-13])
+        if m.get_type() == "PARAM_VALUE" and m.param_id == "MAV_SIGN_CFG":
+            value = m.param_value
+    assert value is not None, "no MAV_SIGN_CFG on this build"
+    assert value == 0.0           # INT32 0 has the same bytes as float 0
+    assert len(flags) >= 50 and all(flags), f"{flags.count(False)} of {len(flags)} frames unsigned"
+    assert link_ids == {255}
+    print(f"\nsigning: MAV_SIGN_CFG = 0, {len(flags)} of {len(flags)} frames signed, link id {link_ids}")
