@@ -22,8 +22,8 @@ from px4sitl import (NAV_STATE_AUTO_LAND, NAV_STATE_AUTO_LOITER, NAV_STATE_AUTO_
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
-#: bounds from PX4 SIH's ground truth over the runs of this suite (README, real PX4 section): the
-#: worst measured plus margin; our own SITL lands at ~0.15 m/s, 1-2 mrad
+#: provisional bounds (tests/px4/README.md): one measured landing on PX4 SIH touched down at
+#: 0.62 m/s, 9 mrad, 0.08 m drift; our own SITL lands at ~0.15 m/s, 1-2 mrad
 MAX_TOUCHDOWN_DOWN_M_S = 1.0
 MAX_TOUCHDOWN_TILT_MRAD = 150.0
 MAX_DRIFT_M = 1.5
