@@ -363,9 +363,14 @@ def first_time(ulog: Any, name: str, fieldname: str, value: int) -> float | None
 
 #: telemetry-age limits for a shared CI machine: PX4 runs in real time next to other jobs, and the
 #: companion's MCAP shows 100-200 ms gaps in ATTITUDE (nominal 250 Hz) under a load of ~10 on 2
-#: cores, which the defaults (0.1 s stale, 0.05 s attitude age) treat as a telemetry fault
+#: cores, which the defaults (0.1 s stale, 0.05 s attitude age) treat as a telemetry fault; the plan on 2 loaded
+#: cores (the plan worker process runs at nice 10 and got so little CPU at load 4-7 that 11 of 14
+#: flights had the plan late, the first attempt by 0.07-6.2 s, all three attempts in 6: the landing
+#: then starts from a reference already descending, thrust 0.05/0.95 bang-bang); a thread at the
+#: loop's priority with 1 s of lead had no late plan at load 6
 LOADED_MACHINE = ("--set", "failsafe.stale_telemetry_s=0.3", "--set", "estimator.max_attitude_age_s=0.3",
-                  "--set", "estimator.max_position_age_s=0.5")
+                  "--set", "estimator.max_position_age_s=0.5",
+                  "--set", "mission.plan_worker=thread", "--set", "mission.plan_lead_s=1.0")
 
 
 class Companion:
