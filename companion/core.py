@@ -76,6 +76,8 @@ class FlightCore:
         self._checked_finite = False
         self.plan_request: Any = None      # pending "plan" (a PlanRequest) until "land"
         self.planned: tuple[Any, Any] | None = None   # (request, LandingPlan) once computed
+        self.engaged = False               # "rewarm" seen: PX4 flies our setpoints (OFFBOARD)
+        self._hold_ref: tuple[float, ...] | None = None   # last output reference while holding
 
     # ------------------------------------------------------------------ inputs
     def on_sample(self, sample: Sample, t_ns: int) -> None:
@@ -120,9 +122,15 @@ class FlightCore:
         elif name == "rewarm":
             # once PX4 is in OFFBOARD our setpoints drive the vehicle: restart the observer and
             # RC from the current estimate (before, they compared the plant with ignored inputs)
+            # and, if PX4's own mode flew the vehicle off the pre-stream hold beyond the tracking
+            # limits (after a take-off it may still climb by tens of cm), hold where it is now
             est = self.estimator.estimate()
             if est is not None and est.valid and est.is_finite() and hasattr(self.controller, "rewarm"):
                 self.controller.rewarm(est)
+                if (self.phase is Phase.HOLD and self.controller.current_plan is None
+                        and self._hold_ref is not None and self._tracking_fault(est, self._hold_ref) is not None):
+                    self.controller.hold(est, t_s=t_s)
+            self.engaged = True
         elif name == "abort":
             self.fault = self.fault or str(args.get("reason", "abort"))
             self.phase = Phase.ABORTED
@@ -202,8 +210,11 @@ class FlightCore:
             self.phase = Phase.ABORTED
             return TickResult(None, self.phase, est, None, self.fault)
         self.last_setpoint = sp
-        if self.phase in (Phase.HOLD, Phase.LANDING):
-            # also while hovering before t0: a hover that is already diving must not start a landing
+        if self.phase is Phase.HOLD:
+            self._hold_ref = diag.y_ref
+        if self.phase is Phase.LANDING or (self.phase is Phase.HOLD and self.engaged):
+            # also while hovering before t0: a hover that is already diving must not start a landing;
+            # not before OFFBOARD, while PX4's mode flies the vehicle away from the pre-stream hold
             err = self._tracking_fault(est, diag.y_ref)
             if err is not None:
                 self.fault = err
