@@ -22,11 +22,13 @@ from px4sitl import (NAV_STATE_AUTO_LAND, NAV_STATE_AUTO_LOITER, NAV_STATE_AUTO_
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
-#: provisional bounds (tests/px4/README.md): one measured landing on PX4 SIH touched down at
-#: 0.62 m/s, 9 mrad, 0.08 m drift; our own SITL lands at ~0.15 m/s, 1-2 mrad
+#: from 9 flights with tests/px4/sih_vehicle.toml (3 each: takeover pymavlink, takeover MAVSDK, full
+#: mission; PX4 ground truth, machine at load 2-6), all landed and disarmed: tilt 6.7-17.0 mrad,
+#: drift 0.05-0.67 m, down 0.05-0.23 m/s but 0.51, 0.66 and 0.78 in three (the companion's height
+#: estimate was ~4 cm low when it cut the thrust: tests/px4/README.md). Margins about 1/3 over the worst
 MAX_TOUCHDOWN_DOWN_M_S = 1.0
-MAX_TOUCHDOWN_TILT_MRAD = 150.0
-MAX_DRIFT_M = 1.5
+MAX_TOUCHDOWN_TILT_MRAD = 22.0
+MAX_DRIFT_M = 0.9
 ARMING_STATE_STANDBY = 1     # vehicle_status.arming_state: disarmed
 
 
@@ -89,6 +91,7 @@ def test_full_mission_from_the_ground(px4, tmp_path):
     td = px4sitl.ground_truth_touchdown(ulog, int(t_off * 1e6))
     print("\n" + td.line("full mission pymavlink"))
     assert td.v_down_m_s <= MAX_TOUCHDOWN_DOWN_M_S and td.tilt_mrad <= MAX_TOUCHDOWN_TILT_MRAD
+    assert td.drift_m <= MAX_DRIFT_M
 
 
 def _params(px4: Px4, action: str, *files: str) -> subprocess.CompletedProcess:
