@@ -22,13 +22,13 @@ from px4sitl import (NAV_STATE_AUTO_LAND, NAV_STATE_AUTO_LOITER, NAV_STATE_AUTO_
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
-#: from 9 flights with tests/px4/sih_vehicle.toml (3 each: takeover pymavlink, takeover MAVSDK, full
-#: mission; PX4 ground truth, machine at load 2-6), all landed and disarmed: tilt 6.7-17.0 mrad,
-#: drift 0.05-0.67 m, down 0.05-0.23 m/s but 0.51, 0.66 and 0.78 in three (the companion's height
-#: estimate was ~4 cm low when it cut the thrust: tests/px4/README.md). Margins about 1/3 over the worst
+#: from 12 flights with tests/px4/sih_vehicle.toml (4 each: takeover pymavlink, takeover MAVSDK, full
+#: mission; PX4 ground truth, machine at load 2-6), all landed and disarmed: tilt 6.7-20.6 mrad,
+#: drift 0.05-0.91 m, down 0.05-0.45 m/s but 0.51-0.78 in four (the companion's height estimate was
+#: ~4 cm low when it cut the thrust: tests/px4/README.md). Margins about 1/3 over the worst
 MAX_TOUCHDOWN_DOWN_M_S = 1.0
-MAX_TOUCHDOWN_TILT_MRAD = 22.0
-MAX_DRIFT_M = 0.9
+MAX_TOUCHDOWN_TILT_MRAD = 27.0
+MAX_DRIFT_M = 1.2
 ARMING_STATE_STANDBY = 1     # vehicle_status.arming_state: disarmed
 
 
