@@ -101,6 +101,8 @@ class FlightCore:
         self.hover_thrust_meas: float | None = None
         lag_ticks = 1 + int(cfg.touchdown.thrust_lag_s * 1e9 / cfg.loop.period_ns)
         self._thrust_hist: collections.deque[float] = collections.deque(maxlen=lag_ticks)
+        support_ticks = max(1, int(round(cfg.touchdown.support_window_s * 1e9 / cfg.loop.period_ns)))
+        self._acc_hist: collections.deque[float] = collections.deque(maxlen=support_ticks)
         self.last_att_rx_ns: int | None = None
         self.last_setpoint: RateThrustSetpoint | None = None
         self.fault: str | None = None
@@ -333,6 +335,9 @@ class FlightCore:
         hover = self.hover_thrust_meas or self.cfg.controller.vehicle.hover_thrust_norm
         thrust = max(self._thrust_hist) if self._thrust_hist else math.nan
         w = self.cfg.touchdown.impulse_window_s
+        acc_up = e.acc_up if e.acc_up is not None else math.nan
+        self._acc_hist.append(acc_up)
+        full = len(self._acc_hist) == self._acc_hist.maxlen
         return td.TouchdownInput(
             t_s=t_s, vz_up_m_s=est.vz_up_m_s,
             range_rate_m_s=e.range_rate(self.cfg.touchdown.range_rate_window_s),
@@ -341,7 +346,8 @@ class FlightCore:
             above_td_m=est.height_m - self.controller.touchdown_height_m,
             impulse_m_s=e.velocity_impulse(w), impulse_prev_m_s=e.velocity_impulse(w, lag=1),
             thrust_felt_ratio=(sum(self._thrust_hist) / len(self._thrust_hist) * tilt_cos / hover
-                               if self._thrust_hist else math.nan))
+                               if self._thrust_hist else math.nan),
+            acc_up_mean_m_s2=sum(self._acc_hist) / len(self._acc_hist) if full else math.nan)
 
     def _measure_hover(self, est: StateEstimate) -> None:
         """Hover thrust as flown just before touchdown: the felt thrust (commanded ``thrust_lag_s``

@@ -51,6 +51,15 @@ lag: the vehicle still feels the earlier, higher thrust).
     within ``fast_height_m`` of the touchdown height: contact at once, one IMU sample after the
     contact. In the air only a force the thrust does not make (a collision) gives it.
 
+(g) held: the mean felt thrust at least ``deep_push`` (0.3) below hover and the IMU's vertical
+    acceleration averaged over ``support_window_s`` above ``-a_deep_support = -(deep_push -
+    hover_uncertainty) g / 2`` (-1.2 m/s^2), with the EKF vertical speed or the range rate at rest,
+    held for ``confirm_s``. For an IMU far noisier than (a) assumes (vibration; PX4 SIH on the
+    ground: +-1-2 m/s^2 per sample) and an EKF velocity that wanders by ~0.1 m/s: in the air that
+    push accelerates down at >= 2.5 m/s^2 on average; 10 samples of 1 m/s^2 noise average to
+    0.3 m/s^2, so the threshold is ~4 sigma from both sides. It is reached once the sink hold has
+    pushed the thrust that far below hover: ``t_push`` grows by ~0.1 s over (a).
+
 Worst-case detection delay after first contact, sinking at ``v <= max_sink_m_s``:
 ``t_stop + t_push + confirm_s``. ``t_stop`` = the gear stopping the vehicle, ~4/omega critically
 damped, worst with one foot against the whole mass: ``omega = sqrt(k / m)`` (stiffness ``k`` per
@@ -105,6 +114,8 @@ class TouchdownConfig:
     impulse_window_s: float = 0.06         # s, fast path (e): baseline of that change (3 position samples at 50 Hz)
     position_period_s: float = 0.02        # s, LOCAL_POSITION_NED period (50 Hz): the fast path confirms over 2 samples
     hard_impact_m_s2: float = 2.5          # m/s^2, fast path (f): IMU acceleration beyond what the thrust explains (~0.25 g)
+    deep_push: float = 0.3                 # -, (g): mean felt thrust this far below hover (fraction) ...
+    support_window_s: float = 0.2          # s, (g): ... and the mean IMU vertical acceleration over this window
 
     def __post_init__(self) -> None:
         def rng(name: str, lo: float, hi: float) -> None:
@@ -131,6 +142,8 @@ class TouchdownConfig:
         rng("impulse_window_s", 0.0, 1.0)
         rng("position_period_s", 0.0, 1.0)
         rng("hard_impact_m_s2", 0.0, 100.0)
+        rng("deep_push", 0.05, 0.9)
+        rng("support_window_s", 0.02, 2.0)
         if self.impulse_dv_m_s > self.min_sink_m_s:
             raise ConfigError(f"touchdown.impulse_dv_m_s = {self.impulse_dv_m_s!r} must be <= "
                               f"touchdown.min_sink_m_s = {self.min_sink_m_s!r} (a stop from the slowest "
@@ -150,6 +163,11 @@ class TouchdownConfig:
     def a_support_m_s2(self) -> float:
         """(a): vertical acceleration above -this while pushing down = supported by the ground."""
         return 0.5 * (self.thrust_margin - self.hover_uncertainty) * GRAVITY_M_S2
+
+    @property
+    def a_deep_support_m_s2(self) -> float:
+        """(g): mean vertical acceleration above -this under a deep push = held by the ground."""
+        return 0.5 * (self.deep_push - self.hover_uncertainty) * GRAVITY_M_S2
 
     @property
     def a_impact_m_s2(self) -> float:
@@ -194,6 +212,7 @@ class TouchdownInput:
     above_td_m: float = math.nan  # height estimate minus the planned touchdown height
     impulse_m_s: float = math.nan       # velocity change the IMU did not see, newest position sample
     impulse_prev_m_s: float = math.nan  # ... the same one position sample earlier
+    acc_up_mean_m_s2: float = math.nan  # IMU vertical acceleration averaged over support_window_s
     thrust_felt_ratio: float = math.nan  # mean commanded thrust over thrust_lag_s * cos(tilt) / hover (NaN: thrust_ratio)
 
 
@@ -229,7 +248,7 @@ class TouchdownDecision:
 
 
 #: reason -> number for the numeric diag channel (0: none yet)
-_REASON_CODE = {"": 0, "signature": 1, "landed_state": 2, "leg_switch": 3, "impulse": 4, "hard_impact": 5}
+_REASON_CODE = {"": 0, "signature": 1, "landed_state": 2, "leg_switch": 3, "impulse": 4, "hard_impact": 5, "held": 6}
 
 
 def step(cfg: TouchdownConfig, state: TouchdownState, x: TouchdownInput) -> TouchdownDecision:
@@ -250,6 +269,11 @@ def step(cfg: TouchdownConfig, state: TouchdownState, x: TouchdownInput) -> Touc
     hard = near_td and impact and excess >= cfg.hard_impact_m_s2
     impulse = (near_td and math.isfinite(x.impulse_m_s) and x.impulse_m_s >= cfg.impulse_dv_m_s
                and math.isfinite(x.impulse_prev_m_s) and x.impulse_prev_m_s >= cfg.impulse_dv_m_s)
+    # (g): a deep push the vehicle does not follow on average, with one of the two speeds at rest
+    at_rest = ((math.isfinite(vz) and abs(vz) <= cfg.still_speed_m_s)
+               or (math.isfinite(rr) and abs(rr) <= cfg.range_rate_max_m_s))
+    held = (math.isfinite(felt) and felt <= 1.0 - cfg.deep_push and math.isfinite(x.acc_up_mean_m_s2)
+            and x.acc_up_mean_m_s2 >= -cfg.a_deep_support_m_s2 and at_rest)
     if state.contact:
         return TouchdownDecision(state, stopped, pushed, supported, impact, impulse)
     impact_s = x.t_s if impact else state.impact_s
@@ -264,6 +288,11 @@ def step(cfg: TouchdownConfig, state: TouchdownState, x: TouchdownInput) -> Touc
         reason = "impulse"
     elif hard:
         reason = "hard_impact"
+    elif held:
+        if not math.isfinite(since):
+            since = x.t_s
+        if x.t_s - since >= cfg.confirm_s - 1e-9:
+            reason = "held"
     elif supported and (stopped or recent_impact):
         if not math.isfinite(since):
             since = x.t_s

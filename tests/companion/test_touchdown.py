@@ -229,3 +229,37 @@ def test_hard_impact_quiet_in_air_noise_at_touchdown_height(seed):
         st = td.step(CFG, st, td.TouchdownInput(0.004 * k, 0.02 * rng.standard_normal(), math.nan, acc,
                                                 thr, above_td_m=0.0, thrust_felt_ratio=thr)).state
     assert not st.contact, st.reason
+
+
+def _deep_push(seed: int, on_ground: bool):
+    """The sink hold pushing the thrust 35 % below hover (felt and commanded), with an IMU far noisier
+    than the SITL's (1 m/s^2 per 50 Hz sample, as PX4 SIH's on the ground) and an EKF vertical
+    speed wandering at -0.1 m/s. On the ground the rangefinder is at rest and the mean acceleration
+    is 0; in the air the vehicle accelerates down at (0.35 - hover error 0.05) g and the range shrinks."""
+    rng = np.random.default_rng(seed)
+    window = int(round(CFG.support_window_s / DT))
+    accs: list[float] = []
+    acc_sample = 0.0
+
+    def sig(k: int, t: float) -> td.TouchdownInput:
+        nonlocal acc_sample
+        mean_acc = 0.0 if on_ground else -(0.35 - 0.05) * G
+        if k % 5 == 0:
+            acc_sample = mean_acc + 1.0 * rng.standard_normal()
+        accs.append(acc_sample)
+        acc_mean = float(np.mean(accs[-window:])) if len(accs) >= window else math.nan
+        rr = 0.0 if on_ground else -(0.1 + (0.35 - 0.05) * G * t)
+        return td.TouchdownInput(t, -0.1 + 0.02 * rng.standard_normal(), rr, acc_sample, 0.65,
+                                 landed_state=2, thrust_felt_ratio=0.65, acc_up_mean_m_s2=acc_mean)
+    return sig
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_held_by_the_ground_under_a_deep_push_despite_a_noisy_imu_and_a_wandering_ekf(seed):
+    t = _run(_deep_push(seed, on_ground=True), 250)
+    assert t is not None and t <= CFG.support_window_s + CFG.confirm_s + 0.02, t
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_a_deep_push_in_the_air_is_never_held(seed):
+    assert _run(_deep_push(seed, on_ground=False), 250) is None
