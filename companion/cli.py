@@ -107,6 +107,8 @@ def _build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argumen
     rep = sub.add_parser("report", help="figures and a Markdown summary from an MCAP log")
     rep.add_argument("log_file", metavar="LOG.mcap")
     rep.add_argument("--out", metavar="DIR", required=True)
+    rep.add_argument("--no-replay", action="store_true")
+    rep.add_argument("--ulog", metavar="PX4.ulg")
 
     pa = sub.add_parser("params", help="check or apply a PX4 .params file over MAVLink")
     pa.add_argument("action", choices=["check", "apply"])

@@ -124,17 +124,23 @@ def main_replay(argv: list[str] | None = None) -> int:
 
 
 def main_report(argv: list[str] | None = None) -> int:
-    """``companion report LOG.mcap --out DIR``: PNG figures + summary.md."""
+    """``companion report LOG.mcap --out DIR [--ulog PX4.ulg]``: PNG figures + summary.md (+ px4.json)."""
     ap = _Parser(prog="companion report", description="Figures and a Markdown summary from an MCAP log.")
     ap.add_argument("log_file", metavar="LOG.mcap")
     ap.add_argument("--out", metavar="DIR", required=True, help="output directory (created)")
     ap.add_argument("--no-replay", action="store_true", help="do not replay the log for the summary")
+    ap.add_argument("--ulog", metavar="PX4.ulg", help="PX4's ULog of the same flight: aligned to the "
+                    "companion's clock, its figures and px4_* metrics added (px4.json)")
     try:
         args = ap.parse_args(argv)
-        run = read_log(args.log_file)
+        ulog = None
+        if args.ulog:
+            from companion.recording.ulog_align import load_ulog
+            ulog = load_ulog(args.ulog)
+        run = read_log(args.log_file, include_link=ulog is not None)
         if run.notice:
             print(f"companion report: {run.notice}", file=sys.stderr)
-        paths = make_report(run, args.out, do_replay=not args.no_replay)
+        paths = make_report(run, args.out, do_replay=not args.no_replay, ulog=ulog)
     except _ArgError as exc:
         print(f"companion report: {exc}", file=sys.stderr)
         return 2

@@ -446,6 +446,14 @@ _METRIC_LABELS = {
 }
 
 
+def _px4_label(key: str) -> tuple[str, str, float]:
+    if key.startswith("px4_"):
+        from companion.recording.report_px4 import PX4_METRIC_LABELS
+        if key in PX4_METRIC_LABELS:
+            return PX4_METRIC_LABELS[key]
+    return key.replace("_", " "), "", 1.0
+
+
 def _cell(v: Any, scale: float = 1.0) -> str:
     if v is None:
         return "—"
@@ -500,7 +508,7 @@ def _summary(run: RecordedRun, metrics: dict[str, Any], figures: list[Path],
         pass
     out += ["", "## Metrics", "", "| metric | value | unit |", "|---|---:|---|"]
     for key, val in metrics.items():
-        label, unit, scale = _METRIC_LABELS.get(key, (key.replace("_", " "), "", 1.0))
+        label, unit, scale = _METRIC_LABELS.get(key) or _px4_label(key)
         if key.startswith("phase_"):
             label, unit = f"time in phase {key[6:-2]}", "s"
         out.append(f"| {_cell(label)} | {_cell(val, scale)} | {unit} |")
@@ -537,8 +545,13 @@ def _summary(run: RecordedRun, metrics: dict[str, Any], figures: list[Path],
     return "\n".join(out) + "\n"
 
 
-def make_report(run: RecordedRun, out_dir: str | Path, *, do_replay: bool = True) -> list[Path]:
+def make_report(run: RecordedRun, out_dir: str | Path, *, do_replay: bool = True,
+                ulog: Any = None) -> list[Path]:
     """Write the figures and ``summary.md`` into ``out_dir`` (created); returns the paths written.
+
+    With ``ulog`` (a :class:`~companion.recording.ulog_align.UlogData`; ``run`` read with its
+    ``/link`` topics) PX4's log is aligned to the run and its figures, ``px4_*`` metrics and
+    ``px4.json`` are added (:mod:`companion.recording.report_px4`).
 
     Raises
     ------
@@ -560,6 +573,14 @@ def make_report(run: RecordedRun, out_dir: str | Path, *, do_replay: bool = True
     figures += _fig_setpoints(view, out, spans)
     figures += _fig_diag(view, out, spans)
     figures += _fig_timing(view, out)
+    px4: dict[str, Any] = {}
+    extra: list[Path] = []
+    if ulog is not None:
+        from companion.recording import report_px4
+        al = report_px4.align_run(run, ulog)
+        figures += report_px4.px4_figures(view, ulog, al, out, spans)
+        px4 = report_px4.px4_metrics(run, ulog, al, view.t_origin_ns * 1e-9)
+        extra.append(report_px4.write_px4_json(out / "px4.json", px4, ulog))
     replay_line = None
     if do_replay and run.ticks:
         try:
@@ -577,5 +598,5 @@ def make_report(run: RecordedRun, out_dir: str | Path, *, do_replay: bool = True
         except Exception as exc:  # noqa: BLE001 (the report is still useful without the replay)
             replay_line = f"Replay not possible: {exc}"
     summary = out / "summary.md"
-    summary.write_text(_summary(run, report_metrics(run), figures, replay_line))
-    return [*figures, summary]
+    summary.write_text(_summary(run, {**report_metrics(run), **px4}, figures, replay_line))
+    return [*figures, summary, *extra]
