@@ -78,7 +78,8 @@ def load_ulog(path: str | Path) -> UlogData:
         raise ReplayError(f"{p} is not a PX4 ULog file (bad magic bytes)")
     try:
         from pyulog import ULog
-        ulog = ULog(str(p), list(ULOG_TOPICS))
+        with open(p, "rb") as f:           # pyulog leaves a file it opened itself open on errors
+            ulog = ULog(f, list(ULOG_TOPICS))
     except Exception as exc:  # noqa: BLE001 (pyulog raises many kinds on a damaged file)
         raise ReplayError(f"{p}: unreadable ULog ({type(exc).__name__}: {exc})") from None
     out = UlogData(path=p, start_s=ulog.start_timestamp * 1e-6, last_s=ulog.last_timestamp * 1e-6)
