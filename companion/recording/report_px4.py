@@ -139,6 +139,13 @@ def px4_figures(view: Any, u: UlogData, al: Alignment, out: Path, spans: list) -
     def ct(t_boot: np.ndarray) -> np.ndarray:
         return view.rel(al.to_companion(t_boot))
 
+    def finish(fig: Any, ax: Any, ylabel: str, title: str, name: str) -> Path:   # one-panel figure
+        ax.set_ylabel(ylabel)
+        ax.set_xlabel("time (s)")
+        _decorate(ax, view, spans, phase_legend=True)
+        fig.suptitle(title)
+        return _save(fig, out / name)
+
     made: list[Path] = []
     # height -------------------------------------------------------------------------------
     fig, axes = _figure(1, height_per_row=3.2)
@@ -154,11 +161,7 @@ def px4_figures(view: Any, u: UlogData, al: Alignment, out: Path, spans: list) -
     if u.has(_GT_LP, "z"):
         t, z = u.get(_GT_LP, "z")
         ax.plot(ct(t), -(z - np.median(z[-20:])), "k--", lw=1.0, label="ground truth −z (from rest)")
-    ax.set_ylabel("height (m)")
-    ax.set_xlabel("time (s)")
-    _decorate(ax, view, spans, phase_legend=True)
-    fig.suptitle("Height: ours vs PX4 EKF vs ground truth")
-    made.append(_save(fig, out / "px4_height.png"))
+    made.append(finish(fig, ax, "height (m)", "Height: ours vs PX4 EKF vs ground truth", "px4_height.png"))
     # attitude -----------------------------------------------------------------------------
     fig, axes = _figure(2, height_per_row=2.3)
     sources = [(_ATT, "PX4 vehicle_attitude", "-"), (_GT_ATT, "ground truth", "k--")]
@@ -203,11 +206,7 @@ def px4_figures(view: Any, u: UlogData, al: Alignment, out: Path, spans: list) -
     if u.has("vehicle_thrust_setpoint", "xyz[2]"):
         t, v = u.get("vehicle_thrust_setpoint", "xyz[2]")
         ax.plot(ct(t), -v, lw=0.9, label="PX4 vehicle_thrust_setpoint −z")
-    ax.set_ylabel("thrust (normalised)")
-    ax.set_xlabel("time (s)")
-    _decorate(ax, view, spans, phase_legend=True)
-    fig.suptitle("Thrust: ours vs PX4's thrust setpoint")
-    made.append(_save(fig, out / "px4_thrust.png"))
+    made.append(finish(fig, ax, "thrust (normalised)", "Thrust: ours vs PX4's thrust setpoint", "px4_thrust.png"))
     # land detector + nav state ------------------------------------------------------------
     fig, axes = _figure(2, height_per_row=2.3)
     ax = axes[0][0]
