@@ -235,7 +235,7 @@ def px4_figures(view: Any, u: UlogData, al: Alignment, out: Path, spans: list) -
         ax.plot(boot, (recv - boot - al.offset_first_s) * 1e3, ".", ms=1.5, alpha=0.5,
                 label=f"receive − boot time ({recv.size} pairs: {', '.join(k.rsplit('/', 1)[-1] for k in used)})")
         ax.plot(al.knots_boot_s, (al.knots_offset_s - al.offset_first_s) * 1e3, "r-", lw=1.2,
-                label=f"offset (window minima, ±{al.uncertainty_s * 1e3:.1f} ms)")
+                label=f"offset (lower envelope, ±{al.uncertainty_s * 1e3:.1f} ms)")
         ax.set_xlabel("PX4 boot time (s)")
         ax.set_ylabel(f"− {al.offset_first_s:.3f} s (ms)")
         ax.grid(True, alpha=0.3)

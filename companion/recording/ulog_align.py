@@ -6,14 +6,15 @@ Every recorded MAVLink message that carries PX4's boot time (``ATTITUDE.time_boo
 ``d = receive_time - boot_time = offset + latency`` with ``latency >= 0``, so the lower envelope of
 ``d`` is the offset (an upper bound of it, tight to the smallest one-way latency, which is well under
 a millisecond on one host). PX4 SITL's clock does not run at the companion's rate (SIH lockstep
-falls behind under CPU load, in steps), so the offset is estimated per short window of boot time
-(the window minimum) and interpolated, not fitted as one constant. The uncertainty is the jitter of
+falls behind under CPU load, in steps), so the offset is not one constant: at each pair it is the
+lowest ``d`` of the next short window of boot time, interpolated between pairs. The uncertainty is the jitter of
 the window minima plus the resolution of the boot-time fields.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -97,7 +98,7 @@ def load_ulog(path: str | Path) -> UlogData:
 # ----------------------------------------------------------------------------- alignment
 @dataclass(frozen=True)
 class Alignment:
-    """``companion_time = boot_time + offset(boot_time)``, offset interpolated between window knots."""
+    """``companion_time = boot_time + offset(boot_time)``, offset interpolated between the knots (pairs)."""
 
     knots_boot_s: np.ndarray
     knots_offset_s: np.ndarray
@@ -133,17 +134,33 @@ class Alignment:
         return {"offset_first_s": self.offset_first_s, "offset_last_s": self.offset_last_s,
                 "px4_clock_lag_s": self.px4_clock_lag_s, "uncertainty_s": self.uncertainty_s,
                 "latency_p50_s": self.latency_p50_s, "latency_p99_s": self.latency_p99_s,
-                "pairs": self.pairs, "windows": int(self.knots_boot_s.size), "window_s": self.window_s,
+                "pairs": self.pairs, "knots": int(self.knots_boot_s.size), "window_s": self.window_s,
                 "boot_first_s": float(self.knots_boot_s[0]), "boot_last_s": float(self.knots_boot_s[-1])}
+
+
+def _forward_min(b: np.ndarray, d: np.ndarray, horizon_s: float) -> np.ndarray:
+    """``out[i] = min(d[j] for b[i] <= b[j] <= b[i] + horizon_s)`` (b sorted), a monotone deque."""
+    out = np.empty_like(d)
+    q: deque[int] = deque()
+    for i in range(b.size - 1, -1, -1):
+        while q and d[q[-1]] >= d[i]:
+            q.pop()
+        q.append(i)
+        while b[q[0]] > b[i] + horizon_s:
+            q.popleft()
+        out[i] = d[q[0]]
+    return out
 
 
 def fit_alignment(recv_s: np.ndarray, boot_s: np.ndarray, *, window_s: float = 0.25,
                   resolution_s: float = 1e-3) -> Alignment:
     """Offset of the companion's clock to PX4's boot clock from (receive time, boot time) pairs.
 
-    Per window of ``window_s`` boot seconds the smallest ``recv - boot`` is the offset (latency is
-    never negative); a window minimum above the later windows' is lowered to them (the offset only
-    grows: PX4's clock may stall, it does not jump ahead). Raises ValueError without pairs.
+    The offset at a pair is the smallest ``recv - boot`` of the pairs up to ``window_s`` boot
+    seconds later: latency is never negative and the offset does not shrink within a window (PX4's
+    clock may stall, it does not run ahead), so a stall is a step right where it happens. The
+    uncertainty is the robust jitter of the per-window minima plus ``resolution_s`` (the boot-time
+    fields' resolution). Raises ValueError with fewer than 2 pairs.
     """
     recv = np.asarray(recv_s, dtype=float)
     boot = np.asarray(boot_s, dtype=float)
@@ -151,19 +168,18 @@ def fit_alignment(recv_s: np.ndarray, boot_s: np.ndarray, *, window_s: float = 0
     recv, boot = recv[ok], boot[ok]
     if recv.size < 2:
         raise ValueError("fewer than 2 boot-time pairs to align the clocks")
-    order = np.argsort(boot, kind="stable")
+    order = np.lexsort((recv - boot, boot))
     recv, boot = recv[order], boot[order]
     d = recv - boot
-    k = np.floor((boot - boot[0]) / window_s).astype(np.int64)
+    first = np.r_[True, boot[1:] != boot[:-1]]          # one knot per boot time: its smallest d
+    kb, kd = boot[first], d[first]
+    env = _forward_min(kb, kd, window_s)
+    lat = recv - (boot + np.interp(boot, kb, env))
+    k = np.floor((kb - kb[0]) / window_s).astype(np.int64)
     starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
-    mins = np.minimum.reduceat(d, starts)
-    knot_b = np.array([boot[s + int(np.argmin(d[s:e]))] for s, e in zip(starts, np.r_[starts[1:], d.size])])
-    mins = np.minimum.accumulate(mins[::-1])[::-1]           # non-decreasing offset
-    aligned = boot + np.interp(boot, knot_b, mins)
-    lat = recv - aligned
-    steps = np.diff(mins)
+    steps = np.diff(np.minimum.reduceat(kd, starts))
     jitter = 1.4826 * float(np.median(np.abs(steps - np.median(steps)))) if steps.size else 0.0
-    return Alignment(knots_boot_s=knot_b, knots_offset_s=mins, pairs=int(d.size),
+    return Alignment(knots_boot_s=kb, knots_offset_s=env, pairs=int(d.size),
                      uncertainty_s=jitter + resolution_s,
                      latency_p50_s=float(np.percentile(lat, 50)), latency_p99_s=float(np.percentile(lat, 99)),
                      window_s=window_s)
