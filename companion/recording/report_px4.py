@@ -11,7 +11,8 @@ Figures (PNG):
 
 Metrics (``px4_*`` keys, in ``summary.md`` and ``px4.json``): the alignment (``px4_align_*``),
 the ULog's attitude against the MCAP's ATTITUDE at the same boot time (a check that the two logs are
-of the same flight), PX4's land-detector and disarm times, and the ground-truth touchdown.
+of the same flight), the lag of PX4's thrust setpoint behind ours (the other link direction: a check
+of the alignment), PX4's land-detector and disarm times, and the ground-truth touchdown.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from companion.recording.errors import ReplayError
-from companion.recording.log_reader import RecordedRun
+from companion.recording.log_reader import CALL_SAMPLE, RecordedRun
 from companion.recording.ulog_align import (Alignment, UlogData, alignment_pairs, fit_alignment,
                                             quat_roll_pitch, truth_touchdown)
 
@@ -40,7 +41,7 @@ def align_run(run: RecordedRun, u: UlogData) -> Alignment:
 
     Raises ReplayError without boot-time pairs or when the two logs do not overlap in boot time.
     """
-    recv, boot, _ = alignment_pairs(run.messages)
+    recv, boot, _ = alignment_pairs(run.messages, core_samples(run))
     if recv.size < 2:
         raise ReplayError(f"{run.path}: no PX4 boot time recorded (/link/in/ATTITUDE, ... or "
                           "/estimate.t_boot_s): cannot align the ULog")
@@ -48,6 +49,32 @@ def align_run(run: RecordedRun, u: UlogData) -> Alignment:
         raise ReplayError(f"{u.path}: PX4 boot time {u.start_s:.1f}-{u.last_s:.1f} s does not overlap the "
                           f"MCAP's {boot.min():.1f}-{boot.max():.1f} s (logs of different flights?)")
     return fit_alignment(recv, boot)
+
+
+def core_samples(run: RecordedRun) -> list[tuple[int, Any]]:
+    """``(t_ns, sample)`` of the recorded core inputs (received at ``t_ns``)."""
+    return [(c[1], c[2]) for c in run.calls if c[0] == CALL_SAMPLE]
+
+
+def thrust_lag_s(run: RecordedRun, u: UlogData, al: Alignment, max_lag_s: float = 0.2) -> float | None:
+    """How much later PX4's ``vehicle_thrust_setpoint`` shows our thrust setpoints, on the aligned
+    clock: the lag (2 ms steps) of the least mean |difference| while we command. It is the other
+    direction of the link (companion -> PX4), so a negative lag means the alignment is off."""
+    if not (run.setpoints and u.has("vehicle_thrust_setpoint", "xyz[2]")):
+        return None
+    ks = sorted(run.setpoints)
+    ts = np.asarray(ks, dtype=float) * 1e-9
+    ours = np.asarray([run.setpoints[k][-1][3] for k in ks], dtype=float)
+    tb, v = u.get("vehicle_thrust_setpoint", "xyz[2]")
+    tp = al.to_companion(tb)
+    lo, hi = max(ts[0], tp[0]) + max_lag_s, min(ts[-1], tp[-1]) - max_lag_s
+    if hi - lo < 1.0:
+        return None
+    grid = np.arange(lo, hi, 0.002)
+    ref = np.interp(grid, ts, ours)
+    lags = np.arange(-max_lag_s, max_lag_s + 1e-9, 0.002)
+    cost = [float(np.nanmean(np.abs(np.interp(grid + lag, tp, -v) - ref))) for lag in lags]
+    return float(lags[int(np.argmin(cost))])
 
 
 def _state_time(run: RecordedRun, *names: str) -> float | None:
@@ -65,6 +92,7 @@ def _first_rise(t: np.ndarray, v: np.ndarray, after: float) -> float | None:
 def px4_metrics(run: RecordedRun, u: UlogData, al: Alignment, t_origin_s: float) -> dict[str, Any]:
     """The ``px4_*`` numbers (times: seconds on the report's axis; NaN/None where not in the logs)."""
     m: dict[str, Any] = {f"px4_align_{k}": v for k, v in al.to_dict().items()}
+    m["px4_thrust_setpoint_lag_s"] = thrust_lag_s(run, u, al)
     if u.has(_ATT, "q[0]"):
         t, _ = u.get(_ATT, "q[0]")
         roll, _ = quat_roll_pitch(*(u.get(_ATT, f"q[{i}]")[1] for i in range(4)))
@@ -113,6 +141,7 @@ PX4_METRIC_LABELS = {
     "px4_align_latency_p50_s": ("receive latency over the aligned clock p50", "ms", 1e3),
     "px4_align_latency_p99_s": ("receive latency over the aligned clock p99", "ms", 1e3),
     "px4_align_pairs": ("boot-time pairs used", "", 1.0),
+    "px4_thrust_setpoint_lag_s": ("PX4's thrust setpoint after ours (aligned clocks; < 0: misaligned)", "ms", 1e3),
     "px4_attitude_match_rms_deg": ("ULog roll vs MCAP ATTITUDE roll at the same boot time (RMS)", "deg", 1.0),
     "px4_landed_t_s": ("PX4 land detector: landed", "s", 1.0),
     "px4_disarmed_t_s": ("PX4 disarmed", "s", 1.0),
@@ -228,7 +257,7 @@ def px4_figures(view: Any, u: UlogData, al: Alignment, out: Path, spans: list) -
     fig.suptitle("PX4 land detector and mode (nav_state 14 = OFFBOARD, 18 = LAND; arming_state 2 = armed)")
     made.append(_save(fig, out / "px4_status.png"))
     # alignment ----------------------------------------------------------------------------
-    recv, boot, used = alignment_pairs(view.run.messages)
+    recv, boot, used = alignment_pairs(view.run.messages, core_samples(view.run))
     if recv.size:
         fig, axes = _figure(1, height_per_row=3.0)
         ax = axes[0][0]

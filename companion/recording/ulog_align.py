@@ -185,34 +185,32 @@ def fit_alignment(recv_s: np.ndarray, boot_s: np.ndarray, *, window_s: float = 0
                      window_s=window_s)
 
 
-def alignment_pairs(messages: Any) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
-    """(receive s, boot s, pairs per topic) from ``messages(topic) -> [(log_time_ns, fields)]``.
+def alignment_pairs(messages: Any, samples: Any = ()) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
+    """(receive s, boot s, pairs per source) from ``messages(topic) -> [(log_time_ns, fields)]``
+    and ``samples``: ``(t_ns, sample)`` of the core's inputs (``sample.t_boot_s``, received at ``t_ns``).
 
-    Uses :data:`BOOT_TIME_FIELDS`; of TIMESYNC only PX4's requests (``tc1 == 0``: ``ts1`` is its
-    clock); without any link topic, ``/estimate.t_boot_s`` (tick time, so a looser envelope).
+    Sources: :data:`BOOT_TIME_FIELDS` (of TIMESYNC only PX4's requests, ``tc1 == 0``: ``ts1`` is its
+    clock), the core's samples, and ``/estimate.t_boot_s`` at its tick (the newest sample it used,
+    received before the tick). Every one is a sample stamped no later than it was received.
     """
     recv: list[float] = []
     boot: list[float] = []
     used: dict[str, int] = {}
-    for topic, name, scale in BOOT_TIME_FIELDS:
-        n = 0
-        for t_ns, m in messages(topic):
-            v = m.get(name)
-            if not isinstance(v, (int, float)) or v <= 0 or (topic.endswith("TIMESYNC") and m.get("tc1") != 0):
-                continue
+
+    def add(source: str, t_ns: int, v: Any, scale: float = 1.0) -> None:
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0:
             recv.append(t_ns * 1e-9)
             boot.append(v * scale)
-            n += 1
-        if n:
-            used[topic] = n
-    if not recv:
-        for t_ns, m in messages("/estimate"):
-            v = m.get("t_boot_s")
-            if isinstance(v, (int, float)) and math.isfinite(v) and v > 0:
-                recv.append(t_ns * 1e-9)
-                boot.append(float(v))
-        if recv:
-            used["/estimate"] = len(recv)
+            used[source] = used.get(source, 0) + 1
+
+    for topic, name, scale in BOOT_TIME_FIELDS:
+        for t_ns, m in messages(topic):
+            if not topic.endswith("TIMESYNC") or m.get("tc1") == 0:
+                add(topic, t_ns, m.get(name), scale)
+    for t_ns, smp in samples:
+        add("/core/sample", t_ns, getattr(smp, "t_boot_s", None))
+    for t_ns, m in messages("/estimate"):
+        add("/estimate", t_ns, m.get("t_boot_s"))
     return np.asarray(recv), np.asarray(boot), used
 
 

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import math
 import struct
 from pathlib import Path
 
@@ -168,3 +169,18 @@ def test_report_with_bad_or_foreign_ulog_exits_2_with_one_line(flight, tmp_path,
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all(e.startswith("companion report: ") for e in err), err
     assert "does not overlap" in err[2]
+
+
+def test_alignment_pairs_take_link_timesync_requests_core_samples_and_estimates():
+    from types import SimpleNamespace
+
+    from companion.recording.ulog_align import alignment_pairs
+    msgs = {"/link/in/ATTITUDE": [(2_000_000_000, {"time_boot_ms": 1500})],
+            "/link/in/TIMESYNC": [(3_000_000_000, {"tc1": 0, "ts1": 2_500_000_000}),
+                                  (3_100_000_000, {"tc1": 5, "ts1": 1})],        # a reply: not PX4's clock
+            "/estimate": [(4_000_000_000, {"t_boot_s": 3.5}), (4_100_000_000, {"t_boot_s": None})]}
+    recv, boot, used = alignment_pairs(lambda t: msgs.get(t, []),
+                                       [(3_500_000_000, SimpleNamespace(t_boot_s=3.0)),
+                                        (3_600_000_000, SimpleNamespace(t_boot_s=math.nan))])
+    assert used == {"/link/in/ATTITUDE": 1, "/link/in/TIMESYNC": 1, "/core/sample": 1, "/estimate": 1}
+    assert np.allclose(recv - boot, 0.5) and np.allclose(np.sort(boot), [1.5, 2.5, 3.0, 3.5])
