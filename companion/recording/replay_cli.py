@@ -133,14 +133,15 @@ def main_report(argv: list[str] | None = None) -> int:
                     "companion's clock, its figures and px4_* metrics added (px4.json)")
     try:
         args = ap.parse_args(argv)
-        ulog = None
+        extra = None
         if args.ulog:
+            from companion.recording.report_px4 import px4_section
             from companion.recording.ulog_align import load_ulog
-            ulog = load_ulog(args.ulog)
-        run = read_log(args.log_file, include_link=ulog is not None)
+            extra = px4_section(load_ulog(args.ulog))
+        run = read_log(args.log_file, include_link=extra is not None)
         if run.notice:
             print(f"companion report: {run.notice}", file=sys.stderr)
-        paths = make_report(run, args.out, do_replay=not args.no_replay, ulog=ulog)
+        paths = make_report(run, args.out, do_replay=not args.no_replay, extra=extra)
     except _ArgError as exc:
         print(f"companion report: {exc}", file=sys.stderr)
         return 2

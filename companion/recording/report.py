@@ -20,8 +20,9 @@ from __future__ import annotations
 import json
 import math
 import re
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -30,7 +31,7 @@ from companion.recording.errors import ReplayError
 from companion.recording.log_reader import CALL_COMMAND, RecordedRun
 from companion.recording.replay import replay
 
-__all__ = ["make_report", "report_metrics"]
+__all__ = ["make_report", "report_metrics", "ReportSection"]
 
 _PHASE_COLORS = {"hold": "#dddddd", "landing": "#d6e9ff", "cut": "#ffe2cc"}
 _CHANNELS = ("height", "roll", "pitch", "yaw")
@@ -446,14 +447,6 @@ _METRIC_LABELS = {
 }
 
 
-def _px4_label(key: str) -> tuple[str, str, float]:
-    if key.startswith("px4_"):
-        from companion.recording.report_px4 import PX4_METRIC_LABELS
-        if key in PX4_METRIC_LABELS:
-            return PX4_METRIC_LABELS[key]
-    return key.replace("_", " "), "", 1.0
-
-
 def _cell(v: Any, scale: float = 1.0) -> str:
     if v is None:
         return "—"
@@ -487,7 +480,7 @@ def _link_budget_section(meta: dict[str, str] | None) -> list[str]:
 
 
 def _summary(run: RecordedRun, metrics: dict[str, Any], figures: list[Path],
-             replay_line: str | None) -> str:
+             replay_line: str | None, labels: dict[str, tuple[str, str, float]] | None = None) -> str:
     out: list[str] = [f"# Flight report: {run.path.name}", ""]
     out.append(f"- log: `{run.path}` ({run.path.stat().st_size / 1e6:.2f} MB, "
                f"{sum(run.topic_counts.values())} messages, {len(run.topic_counts)} topics)")
@@ -508,7 +501,7 @@ def _summary(run: RecordedRun, metrics: dict[str, Any], figures: list[Path],
         pass
     out += ["", "## Metrics", "", "| metric | value | unit |", "|---|---:|---|"]
     for key, val in metrics.items():
-        label, unit, scale = _METRIC_LABELS.get(key) or _px4_label(key)
+        label, unit, scale = _METRIC_LABELS.get(key) or (labels or {}).get(key) or (key.replace("_", " "), "", 1.0)
         if key.startswith("phase_"):
             label, unit = f"time in phase {key[6:-2]}", "s"
         out.append(f"| {_cell(label)} | {_cell(val, scale)} | {unit} |")
@@ -545,13 +538,22 @@ def _summary(run: RecordedRun, metrics: dict[str, Any], figures: list[Path],
     return "\n".join(out) + "\n"
 
 
+@dataclass
+class ReportSection:
+    """What an extra part of the report adds (``make_report(extra=...)``)."""
+
+    figures: list[Path] = field(default_factory=list)
+    metrics: dict[str, Any] = field(default_factory=dict)
+    labels: dict[str, tuple[str, str, float]] = field(default_factory=dict)   # key -> label, unit, scale
+    files: list[Path] = field(default_factory=list)
+
+
 def make_report(run: RecordedRun, out_dir: str | Path, *, do_replay: bool = True,
-                ulog: Any = None) -> list[Path]:
+                extra: Callable[[_View, Path, list], ReportSection] | None = None) -> list[Path]:
     """Write the figures and ``summary.md`` into ``out_dir`` (created); returns the paths written.
 
-    With ``ulog`` (a :class:`~companion.recording.ulog_align.UlogData`; ``run`` read with its
-    ``/link`` topics) PX4's log is aligned to the run and its figures, ``px4_*`` metrics and
-    ``px4.json`` are added (:mod:`companion.recording.report_px4`).
+    ``extra(view, out_dir, phase_spans)`` adds figures, metrics and files (PX4's ULog:
+    :func:`companion.recording.report_px4.px4_section`).
 
     Raises
     ------
@@ -573,14 +575,8 @@ def make_report(run: RecordedRun, out_dir: str | Path, *, do_replay: bool = True
     figures += _fig_setpoints(view, out, spans)
     figures += _fig_diag(view, out, spans)
     figures += _fig_timing(view, out)
-    px4: dict[str, Any] = {}
-    extra: list[Path] = []
-    if ulog is not None:
-        from companion.recording import report_px4
-        al = report_px4.align_run(run, ulog)
-        figures += report_px4.px4_figures(view, ulog, al, out, spans)
-        px4 = report_px4.px4_metrics(run, ulog, al, view.t_origin_ns * 1e-9)
-        extra.append(report_px4.write_px4_json(out / "px4.json", px4, ulog))
+    section = extra(view, out, spans) if extra is not None else ReportSection()
+    figures += section.figures
     replay_line = None
     if do_replay and run.ticks:
         try:
@@ -598,5 +594,6 @@ def make_report(run: RecordedRun, out_dir: str | Path, *, do_replay: bool = True
         except Exception as exc:  # noqa: BLE001 (the report is still useful without the replay)
             replay_line = f"Replay not possible: {exc}"
     summary = out / "summary.md"
-    summary.write_text(_summary(run, {**report_metrics(run), **px4}, figures, replay_line))
-    return [*figures, summary, *extra]
+    summary.write_text(_summary(run, {**report_metrics(run), **section.metrics}, figures, replay_line,
+                                section.labels))
+    return [*figures, summary, *section.files]

@@ -26,10 +26,11 @@ import numpy as np
 
 from companion.recording.errors import ReplayError
 from companion.recording.log_reader import CALL_SAMPLE, RecordedRun
+from companion.recording.report import ReportSection, _decorate, _figure, _save
 from companion.recording.ulog_align import (Alignment, UlogData, alignment_pairs, fit_alignment,
                                             quat_roll_pitch, truth_touchdown)
 
-__all__ = ["align_run", "px4_metrics", "px4_figures"]
+__all__ = ["align_run", "px4_metrics", "px4_figures", "px4_section"]
 
 _LP, _ATT, _GT_LP, _GT_ATT = ("vehicle_local_position", "vehicle_attitude",
                               "vehicle_local_position_groundtruth", "vehicle_attitude_groundtruth")
@@ -163,8 +164,6 @@ def write_px4_json(path: Path, metrics: dict[str, Any], u: UlogData) -> Path:
 # ----------------------------------------------------------------------------- figures
 def px4_figures(view: Any, u: UlogData, al: Alignment, out: Path, spans: list) -> list[Path]:
     """The ``px4_*.png`` figures; ``view`` is the report's run view (time axis, our series)."""
-    from companion.recording.report import _decorate, _figure, _save
-
     def ct(t_boot: np.ndarray) -> np.ndarray:
         return view.rel(al.to_companion(t_boot))
 
@@ -272,3 +271,14 @@ def px4_figures(view: Any, u: UlogData, al: Alignment, out: Path, spans: list) -
         fig.suptitle("Clock alignment: companion time − PX4 boot time")
         made.append(_save(fig, out / "px4_alignment.png"))
     return made
+
+
+def px4_section(u: UlogData) -> Any:
+    """``make_report(extra=px4_section(u))``: the run (read with its ``/link`` topics) aligned to
+    ``u``; figures, ``px4_*`` metrics and ``px4.json``. ReplayError when the logs cannot be aligned."""
+    def section(view: Any, out: Path, spans: list) -> ReportSection:
+        al = align_run(view.run, u)
+        metrics = px4_metrics(view.run, u, al, view.t_origin_ns * 1e-9)
+        return ReportSection(figures=px4_figures(view, u, al, out, spans), metrics=metrics,
+                             labels=PX4_METRIC_LABELS, files=[write_px4_json(out / "px4.json", metrics, u)])
+    return section
