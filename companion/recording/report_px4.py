@@ -135,8 +135,8 @@ def px4_metrics(run: RecordedRun, u: UlogData, al: Alignment, t_origin_s: float)
 
 
 PX4_METRIC_LABELS = {
-    "px4_align_offset_first_s": ("clock offset companion − PX4 boot, first window", "s", 1.0),
-    "px4_align_offset_last_s": ("clock offset companion − PX4 boot, last window", "s", 1.0),
+    "px4_align_offset_first_s": ("clock offset companion − PX4 boot, first window", "ms", 1e3),
+    "px4_align_offset_last_s": ("clock offset companion − PX4 boot, last window", "ms", 1e3),
     "px4_align_px4_clock_lag_s": ("PX4 clock fell behind over the flight by", "ms", 1e3),
     "px4_align_uncertainty_s": ("alignment uncertainty (window-minimum jitter + field resolution)", "ms", 1e3),
     "px4_align_latency_p50_s": ("receive latency over the aligned clock p50", "ms", 1e3),
