@@ -63,13 +63,13 @@ def next_plan_lead(lead_s: float, solve_s: float, attempt: int, max_lead_s: floa
     """Lead for the next landing-plan request after a solve of ``solve_s`` finished after its t0.
 
     The next request leaves twice the measured solve time (a loaded machine is rarely faster on the
-    next try), never less than before; None when the attempts are used up or the lead needed
-    exceeds ``max_lead_s`` (the filters' snapshot would be too old to land from).
+    next try), never less than before and at most ``max_lead_s`` (the first solve may include the
+    plan worker's start; the filters' snapshot must not get too old to land from); None when the
+    attempts are used up.
     """
     if attempt >= PLAN_ATTEMPTS:
         return None
-    lead = max(lead_s, 2.0 * solve_s)
-    return lead if lead <= max_lead_s else None
+    return min(max(lead_s, 2.0 * solve_s), max(lead_s, max_lead_s))
 
 
 async def param_preflight(mission: "Mission") -> None:

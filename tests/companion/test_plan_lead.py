@@ -13,9 +13,9 @@ def test_next_lead_covers_twice_the_measured_solve():
     assert next_plan_lead(0.25, 0.05, 1, 2.0) == 0.25       # never less lead than before
 
 
-def test_no_more_attempts_or_too_much_lead_means_abort():
+def test_the_lead_is_capped_and_no_more_attempts_means_abort():
+    assert next_plan_lead(0.25, 1.5, 1, 2.0) == 2.0           # capped: the snapshot must stay fresh
     assert next_plan_lead(0.25, 0.4, PLAN_ATTEMPTS, 2.0) is None
-    assert next_plan_lead(0.25, 1.5, 1, 2.0) is None          # 3 s of lead: the snapshot is too old
 
 
 def test_max_plan_lead_is_validated():

@@ -235,22 +235,24 @@ class Gcs:
         cm = self.hb.custom_mode if self.hb is not None else 0
         return (cm >> 16) & 0xFF, (cm >> 24) & 0xFF
 
-    def command(self, cmd: int, *p: float, timeout_s: float = 2.0) -> int:
-        """COMMAND_LONG to the autopilot; the MAV_RESULT (or -1 without an ACK)."""
+    def command(self, cmd: int, *p: float, timeout_s: float = 2.0, retries: int = 1) -> int:
+        """COMMAND_LONG to the autopilot; the MAV_RESULT (or -1 without an ACK). Without an ACK the
+        command is sent again (``confirmation`` counting up), as QGroundControl does."""
         params = list(p) + [0.0] * (7 - len(p))
-        self.conn.mav.command_long_send(self.px4.sysid, 1, cmd, 0, *params)
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            m = self.conn.recv_match(blocking=True, timeout=0.1)
-            if m is None:
-                continue
-            self._note(m)
-            if m.get_type() == "COMMAND_ACK" and m.command == cmd:
-                return m.result
+        for confirmation in range(max(1, retries)):
+            self.conn.mav.command_long_send(self.px4.sysid, 1, cmd, confirmation, *params)
+            end = time.monotonic() + timeout_s
+            while time.monotonic() < end:
+                m = self.conn.recv_match(blocking=True, timeout=0.1)
+                if m is None:
+                    continue
+                self._note(m)
+                if m.get_type() == "COMMAND_ACK" and m.command == cmd:
+                    return m.result
         return -1
 
-    def set_mode(self, main: int, sub: int = 0) -> int:
-        return self.command(M.MAV_CMD_DO_SET_MODE, 1, main, sub)
+    def set_mode(self, main: int, sub: int = 0, retries: int = 1) -> int:
+        return self.command(M.MAV_CMD_DO_SET_MODE, 1, main, sub, retries=retries)
 
     def arm(self, timeout_s: float = 30.0) -> None:
         """Arm, retrying while PX4's preflight checks are not yet passed (heading estimate after boot)."""
@@ -368,6 +370,9 @@ def first_time(ulog: Any, name: str, fieldname: str, value: int) -> float | None
 #: flights had the plan late, the first attempt by 0.07-6.2 s, all three attempts in 6: the landing
 #: then starts from a reference already descending, thrust 0.05/0.95 bang-bang); a thread at the
 #: loop's priority with 1 s of lead had no late plan at load 6
+#: the SIH vehicle as its owner describes it (None: the companion's default configuration)
+SIH_VEHICLE = REPO / "tests" / "px4" / "sih_vehicle.toml"
+
 LOADED_MACHINE = ("--set", "failsafe.stale_telemetry_s=0.3", "--set", "estimator.max_attitude_age_s=0.3",
                   "--set", "estimator.max_position_age_s=0.5",
                   "--set", "mission.plan_worker=thread", "--set", "mission.plan_lead_s=1.0")
@@ -377,10 +382,10 @@ class Companion:
     """``companion fly`` as a user runs it, its stderr (INFO log) read line by line."""
 
     def __init__(self, px4: Px4, *args: str, backend: str = "pymavlink", url: str | None = None,
-                 log: Path | None = None) -> None:
+                 log: Path | None = None, config: Path | None = SIH_VEHICLE) -> None:
         import threading
         cmd = companion_cmd("fly", "--connect", url or px4.url, "--backend", backend,
-                            "--config", str(REPO / "tests" / "px4" / "sih_vehicle.toml"),
+                            *(["--config", str(config)] if config is not None else []),
                             "--log-level", "INFO", *(["--log", str(log)] if log else []),
                             *LOADED_MACHINE, *args)
         self.proc = subprocess.Popen(cmd, env=companion_env(), stdout=subprocess.PIPE,
