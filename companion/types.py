@@ -44,12 +44,15 @@ class LocalPositionSample:
 
 @dataclass(frozen=True, slots=True)
 class DistanceSample:
-    """DISTANCE_SENSOR (#132), converted to metres; ``distance_m`` is NaN when out of range."""
+    """DISTANCE_SENSOR (#132), converted to metres; ``distance_m`` is NaN when out of range, and
+    ``below_min`` says the reading was under the sensor's minimum (the surface closer than it
+    measures: alive, not a fault)."""
 
     t_boot_s: float
     distance_m: float
     min_m: float
     max_m: float
+    below_min: bool = False
 
 
 @dataclass(frozen=True, slots=True)

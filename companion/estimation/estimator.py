@@ -114,6 +114,7 @@ class Estimator:
     kf_t: float | None = None
     acc_up: float | None = None
     landed_state: int = 0             # MAV_LANDED_STATE from the newest VehicleStatus (0: unknown)
+    range_below_min_t: float = -math.inf  # newest reading under the sensor's minimum (PX4's clock)
     _rng_hist: deque = field(default_factory=lambda: deque(maxlen=64))   # (t_boot_s, distance_m)
     # (t_boot_s, measured vertical velocity, integral of acc_up up to then): the velocity impulse
     _vel_hist: deque = field(default_factory=lambda: deque(maxlen=32))
@@ -154,6 +155,12 @@ class Estimator:
             self.pos = s
             self._kf_position(s)
         elif isinstance(s, DistanceSample):
+            if s.below_min and math.isfinite(s.t_boot_s) and math.isnan(s.distance_m):
+                # the surface is closer than the sensor measures (on the ground, or about to be):
+                # the sensor is alive, the plane keeps its last offset
+                self.range_below_min_t = max(self.range_below_min_t, s.t_boot_s)
+                self.accepted["range_below_min"] += 1
+                return True
             if not (math.isfinite(s.t_boot_s) and math.isfinite(s.distance_m)):
                 return self._reject("range_invalid")
             if not (s.min_m <= s.distance_m <= s.max_m):
@@ -305,7 +312,7 @@ class Estimator:
             return "attitude_stale"
         if newest - self.pos.t_boot_s > self.cfg.max_position_age_s:
             return "position_stale"
-        if newest - self.rng.t_boot_s > self.cfg.max_range_age_s:
+        if newest - max(self.rng.t_boot_s, self.range_below_min_t) > self.cfg.max_range_age_s:
             return "range_stale"
         return None
 

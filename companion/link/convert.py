@@ -63,4 +63,4 @@ def distance_from(m: Any) -> DistanceSample | None:
         return None
     lo, hi, cur = m.min_distance / 100.0, m.max_distance / 100.0, m.current_distance / 100.0
     dist = cur if lo <= cur <= hi else math.nan
-    return DistanceSample(m.time_boot_ms / 1e3, dist, lo, hi)
+    return DistanceSample(m.time_boot_ms / 1e3, dist, lo, hi, cur < lo)

@@ -78,7 +78,8 @@ class PluginTelemetry:
         if math.isfinite(pitch) and abs((pitch + 180.0) % 360.0 - 180.0 + 90.0) > 1.0:
             return                                 # keep downward-facing sensors only
         lo, hi, cur = d.minimum_distance_m, d.maximum_distance_m, d.current_distance_m
-        self._emit(DistanceSample(self._last_t_boot_s, cur if lo <= cur <= hi else math.nan, lo, hi), t_ns)
+        self._emit(DistanceSample(self._last_t_boot_s, cur if lo <= cur <= hi else math.nan, lo, hi,
+                                  bool(cur < lo)), t_ns)
 
     def _p_status(self, t_ns: int) -> None:
         if self._armed is None or self._flight_mode is None:

@@ -73,3 +73,37 @@ def test_estimator_flags_stale_attitude():
     est.update(LocalPositionSample(1.2, (0.0, 0.0, -1.0), (0.0, 0.0, 0.0)))
     assert est.freshness_fault() == "attitude_stale"
     assert est.estimate().valid is False
+
+
+def test_a_range_below_the_sensor_minimum_keeps_it_fresh_but_is_not_fused():
+    """On the ground a downward sensor reads under its minimum (PX4 SIH: the CoM at ~0): the
+    sensor is alive, the plane offset keeps its last value, and range_stale does not fire."""
+    est = Estimator(EstimatorConfig(max_range_age_s=1.0, max_attitude_age_s=5.0, max_position_age_s=5.0))
+    est.update(AttitudeSample(1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    est.update(LocalPositionSample(1.0, (0.0, 0.0, -0.1), (0.0, 0.0, 0.0)))
+    assert est.update(DistanceSample(1.0, 0.1, 0.05, 8.0))
+    c = est.plane_c
+    for k in range(1, 30):
+        t = 1.0 + 0.1 * k
+        est.update(AttitudeSample(t, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        est.update(LocalPositionSample(t, (0.0, 0.0, -0.02), (0.0, 0.0, 0.0)))
+        assert est.update(DistanceSample(t, math.nan, 0.05, 8.0, below_min=True))
+    assert est.plane_c == c and est.freshness_fault() is None
+    assert est.accepted["range_below_min"] == 29
+    # a dead sensor (no sample at all) still goes stale
+    est.update(AttitudeSample(5.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    assert est.freshness_fault() == "range_stale"
+    # an invalid reading that is not below the minimum is still rejected
+    assert not est.update(DistanceSample(5.0, math.nan, 0.05, 8.0))
+
+
+def test_distance_sensor_below_min_from_mavlink():
+    from types import SimpleNamespace
+
+    from companion.link.convert import distance_from
+    m = SimpleNamespace(orientation=25, min_distance=5, max_distance=800, current_distance=0, time_boot_ms=2000)
+    s = distance_from(m)
+    assert s is not None and math.isnan(s.distance_m) and s.below_min
+    m.current_distance = 900
+    s = distance_from(m)
+    assert math.isnan(s.distance_m) and not s.below_min
