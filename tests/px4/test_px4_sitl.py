@@ -152,6 +152,21 @@ def test_companion_killed_mid_landing_px4_offboard_loss_action_lands(px4, tmp_pa
     assert after[:2] == [NAV_STATE_OFFBOARD, NAV_STATE_AUTO_LAND], after
 
 
+def _in_hold_then_land(gcs) -> None:
+    """The vehicle is in Hold and still armed; the GCS lands it and PX4 disarms."""
+    gcs.pump(1.0)
+    assert gcs.mode() == (PX4_MAIN_AUTO, PX4_AUTO_LOITER) and gcs.armed
+    gcs.set_mode(PX4_MAIN_AUTO, 6)
+    gcs.wait(lambda: not gcs.armed, 40.0, "Land and disarm")
+
+
+def _offboard_then_hold(px4: Px4) -> None:
+    """PX4's own log: from OFFBOARD straight to Hold."""
+    px4.stop()
+    after = _after_offboard(ulog := _ulog(px4), px4sitl.nav_states(ulog))
+    assert after[:2] == [NAV_STATE_OFFBOARD, NAV_STATE_AUTO_LOITER], after
+
+
 def test_gcs_mode_switch_mid_landing_companion_stands_down(px4, tmp_path):
     comp = _fly_until_landing(px4, tmp_path)
     time.sleep(0.5)
@@ -162,16 +177,11 @@ def test_gcs_mode_switch_mid_landing_companion_stands_down(px4, tmp_path):
         rc, out, err = comp.finish(20.0)
         assert rc == 1, err[-2000:]
         assert "offboard lost" in err
-        gcs.pump(1.0)
-        assert gcs.mode() == (PX4_MAIN_AUTO, PX4_AUTO_LOITER) and gcs.armed   # nobody fought the GCS
-        gcs.set_mode(PX4_MAIN_AUTO, 6)                                        # land it
-        gcs.wait(lambda: not gcs.armed, 40.0, "Land and disarm")
+        _in_hold_then_land(gcs)                   # nobody fought the GCS
     finally:
         gcs.close()
         comp.finish(5.0)        # never leave the companion (and its pipes) behind on a failure
-    px4.stop()
-    after = _after_offboard(ulog := _ulog(px4), px4sitl.nav_states(ulog))
-    assert after[:2] == [NAV_STATE_OFFBOARD, NAV_STATE_AUTO_LOITER], after
+    _offboard_then_hold(px4)
 
 
 def test_ctrl_c_mid_landing_hands_the_vehicle_to_hold(px4, tmp_path):
@@ -184,16 +194,11 @@ def test_ctrl_c_mid_landing_hands_the_vehicle_to_hold(px4, tmp_path):
     gcs = px4.gcs()
     try:
         gcs.wait(lambda: gcs.hb is not None, 5.0, "HEARTBEAT")
-        gcs.pump(1.0)
-        assert gcs.mode() == (PX4_MAIN_AUTO, PX4_AUTO_LOITER) and gcs.armed
-        gcs.set_mode(PX4_MAIN_AUTO, 6)
-        gcs.wait(lambda: not gcs.armed, 40.0, "Land and disarm")
+        _in_hold_then_land(gcs)
     finally:
         gcs.close()
         comp.finish(5.0)        # never leave the companion (and its pipes) behind on a failure
-    px4.stop()
-    after = _after_offboard(ulog := _ulog(px4), px4sitl.nav_states(ulog))
-    assert after[:2] == [NAV_STATE_OFFBOARD, NAV_STATE_AUTO_LOITER], after
+    _offboard_then_hold(px4)
 
 
 def _free_udp_port() -> int:
