@@ -2,6 +2,7 @@
 
 Subcommands:
   fly       connect to PX4 and land (``--takeover`` from a hover, or take off first)
+  identify  fly a short excitation in OFFBOARD, fit the vehicle and the link, write a config file
   demo      land on the built-in SITL in lockstep through real MAVLink bytes; prints a result table
   replay    re-run estimator and controller on a recorded MCAP log and compare setpoints
   report    figures and a Markdown summary from an MCAP log
@@ -94,6 +95,21 @@ def _build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argumen
                      help="MAVLink 2 signing: FILE holds the 32-byte secret as 64 hex digits (mode 600); "
                           "sign everything sent, drop unsigned / wrongly signed / replayed input")
     add_common_config(fly)
+
+    idf = sub.add_parser("identify", help="identify the vehicle and the link in flight; write a config file",
+                         description="On the ground (rangefinder at rest), take off (or --takeover), then in "
+                                     "OFFBOARD: hover, collective steps, rate doublets per axis, TIMESYNC; "
+                                     "hand back to Hold; fit hover thrust, thrust and rate-loop lags, latency, "
+                                     "noise and rest height; write them as a companion config. Exit 0 written, "
+                                     "1 stopped or a fit refused (nothing written), 2 usage/config error.")
+    idf.add_argument("--connect", metavar="URL", help="MAVSDK-style URL (default from config)")
+    idf.add_argument("--out", metavar="vehicle.toml", required=True, help="the config file to write")
+    idf.add_argument("--takeover", action="store_true",
+                     help="the vehicle is already hovering: start from there (no ground measurement)")
+    idf.add_argument("--report", metavar="DIR", help="write summary.json, summary.md and fit plots (PNG) to DIR")
+    idf.add_argument("--skip-param-check", action="store_true",
+                     help="do not check PX4's offboard-loss / forwarding parameters (not for real flights)")
+    add_common_config(idf)
     for register in command_plugins():     # the harness's demo and campaign, when installed
         register(sub)
 
@@ -292,6 +308,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.cmd == "fly":
             return asyncio.run(_fly(args))
+        if args.cmd == "identify":
+            from companion.identify.run import identify_main
+            extra = {"link.url": args.connect} if args.connect else {}
+            return asyncio.run(identify_main(args, load_cfg(args, extra)))
         handler = getattr(args, "handler", None)
         if handler is not None:             # a plugin's sub-command
             return handler(args)

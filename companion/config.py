@@ -17,6 +17,7 @@ from typing import Any
 
 from companion.errors import ConfigError
 from companion.estimation.estimator import EstimatorConfig
+from companion.identify.config import IdentifyConfig
 from companion.touchdown import TouchdownConfig
 
 
@@ -187,6 +188,7 @@ class AppConfig:
     gear: GearConfig = field(default_factory=GearConfig)
     touchdown: TouchdownConfig = field(default_factory=TouchdownConfig)
     controller: Any = field(default_factory=_controller_default)
+    identify: IdentifyConfig = field(default_factory=IdentifyConfig)   # `companion identify` only
 
     def __post_init__(self) -> None:
         # one source of truth: the loop rate and the landing horizon are set in [loop] and

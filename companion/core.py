@@ -373,6 +373,11 @@ class FlightCore:
         elif t_s > self._prev_ref[0]:
             self._plan_sink = -(ref_h - self._prev_ref[1]) / (t_s - self._prev_ref[0])
 
+    def check_estimate(self, est: StateEstimate, t_ns: int) -> str | None:
+        """The per-tick telemetry checks (non-finite, stale attitude, estimate not valid): a
+        reason, or None (for a mission that flies its own setpoints, as ``companion identify``)."""
+        return self._check(est, t_ns)
+
     def _check(self, est: StateEstimate, t_ns: int) -> str | None:
         if est is not self._checked_est:     # the estimator hands out the same object until a sample lands
             self._checked_est, self._checked_finite = est, est.is_finite()

@@ -165,12 +165,16 @@ class Mission:
                 await asyncio.wait({fut, self._loop_task}, return_when=asyncio.FIRST_COMPLETED)
         self._command(name, **args)
 
-    def _tick(self, t_ns: int) -> bool:
+    def _resolve_after_tick(self) -> None:
+        """Wake the :meth:`_command_after_tick` waiters (called at the start of every tick)."""
         if self._after_tick:
             waiters, self._after_tick = self._after_tick, []
             for fut in waiters:
                 if not fut.done():
                     fut.get_loop().call_soon(_resolve, fut)
+
+    def _tick(self, t_ns: int) -> bool:
+        self._resolve_after_tick()
         rec = self._recording
         if rec:
             self.rec.log("/core/tick", t_ns, {"t_ns": t_ns})
@@ -291,7 +295,8 @@ class Mission:
             result.rejected = dict(self.core.estimator.rejected)
         return result
 
-    async def _fly(self, takeover: bool, result: MissionResult) -> None:
+    async def _connect(self) -> None:
+        """Open the link, run the pre-flight hook, prepare the real-time runtime."""
         cfg = self.cfg
         self._set_state("connecting", url=cfg.link.url)
         await self.link.start(timeout_s=cfg.link.connect_timeout_s)
@@ -302,14 +307,10 @@ class Mission:
             # before the estimate is awaited: the one full collection here must not look like a
             # telemetry gap to the first tick
             self._restore_runtime = prepare_runtime(cfg.loop.realtime_priority, cfg.loop.gc_freeze)
-        self._set_state("waiting_for_estimate")
-        await self._wait_for(lambda: self.core.estimator.ready() and self.link.status is not None,
-                             10.0, "attitude, position and rangefinder telemetry")
-        if not takeover:
-            await self._take_off()
-        self._verify_hover()
-        lp = cfg.mission.landing_point_ne_m
-        self._command("hold", **({"landing_point_ne": list(lp)} if lp is not None else {}))
+
+    async def _enter_offboard(self) -> None:
+        """Start the control loop, pre-stream its setpoints, switch PX4 to OFFBOARD."""
+        cfg = self.cfg
         self._set_state("prestream")
         self._loop_task = asyncio.create_task(
             run_fixed_rate(self.clock, cfg.loop.period_ns, self._tick, stats=self.stats,
@@ -328,6 +329,19 @@ class Mission:
         # on the API link) may show OFFBOARD up to a second later: restart the filters at the ACK
         await self._command_after_tick("rewarm")
         await self._wait_for(self._in_offboard, cfg.mission.offboard_ack_timeout_s, "OFFBOARD in HEARTBEAT")
+
+    async def _fly(self, takeover: bool, result: MissionResult) -> None:
+        cfg = self.cfg
+        await self._connect()
+        self._set_state("waiting_for_estimate")
+        await self._wait_for(lambda: self.core.estimator.ready() and self.link.status is not None,
+                             10.0, "attitude, position and rangefinder telemetry")
+        if not takeover:
+            await self._take_off()
+        self._verify_hover()
+        lp = cfg.mission.landing_point_ne_m
+        self._command("hold", **({"landing_point_ne": list(lp)} if lp is not None else {}))
+        await self._enter_offboard()
         self._set_state("settle", seconds=cfg.mission.settle_s)
         lead = cfg.mission.plan_lead_s
         await self._watch(max(0.0, cfg.mission.settle_s - lead))

@@ -195,9 +195,22 @@ class LockstepRun:
         return {k: a[:, i].copy() for i, k in enumerate(TRACE_KEYS)}
 
     async def run(self) -> DemoResult:
-        sim, clock = self.sim, self.clock
         wall0 = time.perf_counter()
         task = asyncio.create_task(self.mission.run(takeover=self.opts.start == "hover"), name="mission")
+        mres = await self.drive(task)
+        await self.link.close()
+        wall = time.perf_counter() - wall0
+        truth = self.sim.result()
+        tr = self.trace
+        metrics = compute_metrics(mres, truth, tr, self.sim_ns * 1e-9, wall)
+        self.rec.log("/result", self.clock.now_ns(), {k: v for k, v in metrics.items()
+                                                       if isinstance(v, (int, float, bool, str)) or v is None})
+        return DemoResult(mres, truth, metrics, tr)
+
+    async def drive(self, task: "asyncio.Task[MissionResult]") -> MissionResult:
+        """Step the simulation in lockstep with the companion until ``task`` (a mission's ``run``)
+        ends or ``opts.max_sim_s`` of simulated time pass; the task's result."""
+        sim, clock = self.sim, self.clock
         step_ns = int(round(sim.cfg.physics_dt_s * 1e9))
         max_ns = int(self.opts.max_sim_s * 1e9)
         loop = asyncio.get_running_loop()
@@ -243,18 +256,10 @@ class LockstepRun:
                     down.clear()
                 sim.set_receiver(feed)
         try:
-            mres = await task
+            return await task
         except asyncio.CancelledError:
-            mres = MissionResult(Outcome.ABORTED,
+            return MissionResult(Outcome.ABORTED,
                                  reason=f"simulation time limit {self.opts.max_sim_s} s reached")
-        await self.link.close()
-        wall = time.perf_counter() - wall0
-        truth = sim.result()
-        tr = self.trace
-        metrics = compute_metrics(mres, truth, tr, self.sim_ns * 1e-9, wall)
-        self.rec.log("/result", clock.now_ns(), {k: v for k, v in metrics.items()
-                                                  if isinstance(v, (int, float, bool, str)) or v is None})
-        return DemoResult(mres, truth, metrics, tr)
 
 
 async def run_lockstep(cfg: AppConfig, opts: DemoOptions, recorder: Recorder | None = None,
