@@ -103,3 +103,36 @@ def rate_loop_truth_doublets(plant: PlantConfig, axis: int, icfg: "IdentifyConfi
                  else float(sim.plant.state.omega_frd_rad_s[axis]))
     return fit_response(np.array(t_u), np.array(u), np.array(t_y), np.array(y), model=model,
                         fit_offset=False, gain=1.0, delay_bounds_s=(0.0, 0.6 if axis == 2 else 0.3))
+
+
+def rate_loop_truth_replay(plant: PlantConfig, axis: int, t_u: np.ndarray, u: np.ndarray,
+                           model: str = FIRST_ORDER, params_file: str | None = None) -> ResponseFit:
+    """The SITL's rate loop fitted on **the same input identify flew**: the rate setpoints
+    ``u(t_u)`` of ``axis`` as identify sent them (hold + doublets) fed straight into the commander
+    of a noise-free copy of ``plant`` (no link, other axes 0), the rate PX4 reports (its filtered
+    gyro) fitted with the same model. Isolates identify's own error (noise, link, stamp mapping,
+    the flight around it) from the model's dependence on the excitation."""
+    quiet = dataclasses.replace(plant, disturbances=False, sensor_noise=False, start="hover",
+                                start_height_m=3.0, wind_ned_m_s=(0.0, 0.0, 0.0), gust_std_m_s=0.0)
+    sim = Simulation(SimConfig(plant=quiet, params_file=params_file))
+    c = sim.commander
+    hov = float(sim.plant.hover_motor_cmd())
+    c.on_attitude_target(sim.t_s, 128, (1, 0, 0, 0), 0.0, 0.0, 0.0, hov)
+    if c.request_mode(Mode.OFFBOARD) != MavResult.ACCEPTED:
+        raise RuntimeError("the SITL refused OFFBOARD for the rate-loop replay")
+    t_u = np.asarray(t_u, float) - float(t_u[0]) + 0.3
+    u = np.asarray(u, float)
+    k, sp = 0, [0.0, 0.0, 0.0]
+    t_sent, u_sent, t_y, y = [0.0], [0.0], [], []
+    while sim.t_s < t_u[-1] + 0.3:
+        while k < t_u.size and t_u[k] <= sim.t_s + 1e-9:
+            sp[axis] = float(u[k])
+            c.on_attitude_target(sim.t_s, 128, (1, 0, 0, 0), *sp, hov)
+            t_sent.append(sim.t_s)
+            u_sent.append(sp[axis])
+            k += 1
+        sim.step()
+        t_y.append(sim.t_s)
+        y.append(float(sim.rate_ctrl.rate[axis]))
+    return fit_response(np.array(t_sent), np.array(u_sent), np.array(t_y), np.array(y), model=model,
+                        fit_offset=False, gain=1.0, delay_bounds_s=(0.0, 0.6 if axis == 2 else 0.3))

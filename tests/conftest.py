@@ -23,7 +23,7 @@ TESTS = Path(__file__).resolve().parent
 #: Modules outside ``tests/security/`` and the top level that fly or serve the SITL (some of
 #: their tests may be smaller; the module's main subject decides).
 INTEGRATION_MODULES = frozenset({
-    "companion/test_campaign.py", "companion/test_demo_cli.py", "companion/test_mission_sitl.py",
+    "companion/test_campaign.py", "companion/test_demo_cli.py", "companion/test_identify_sitl.py", "companion/test_mission_sitl.py",
     "companion/test_planning.py", "companion/test_px4params.py", "companion/test_replay.py",
     "companion/test_recording.py", "controller/test_ctrl_sitl_loop.py",
     "sitl/test_mavsdk_client.py", "sitl/test_pymavlink_client.py",

@@ -11,8 +11,8 @@ with ``s`` the unit-step response of
 * ``"second_order"``: ``wn^2 / (s^2 + 2 zeta wn s + wn^2)`` (under-damped, ``zeta < 1``),
 
 ``D`` a dead time and ``r_j`` optional extra regressors (e.g. the vertical velocity for drag). The
-response to the piecewise-constant input is the sum of step responses at the input's changes
-(exact, so the cost is smooth in ``D`` and ``tau``; no simulation grid). ``G``, ``offset`` and
+response to the piecewise-constant input is simulated exactly (zero-order-hold discretisation) on
+a 0.25 ms grid and the dead time applied by interpolation, so the cost is smooth in ``D``. ``G``, ``offset`` and
 ``b_j`` enter linearly and are solved by least squares for each ``(tau, D)`` (variable projection);
 ``(tau, D)`` (or ``(wn, zeta, D)``) by :func:`scipy.optimize.least_squares` from the best point of
 a coarse grid. Uncertainties are one standard deviation from the Jacobian at the optimum with the
@@ -27,8 +27,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.signal import cont2discrete, lfilter, lfilter_zi
 
-__all__ = ["ResponseFit", "fit_response", "step_response", "model_response", "white_noise_std",
+__all__ = ["ResponseFit", "fit_response", "model_response", "white_noise_std",
            "RoundTrip", "round_trip", "stamp_offset_s", "FIRST_ORDER", "SECOND_ORDER"]
 
 FIRST_ORDER = "first_order"
@@ -92,39 +93,37 @@ class ResponseFit:
                 "n": self.n}
 
 
-def step_response(t: np.ndarray, model: str, p: tuple[float, ...]) -> np.ndarray:
-    """Unit-step response at times ``t`` (s; 0 for ``t <= 0``) of ``model`` with shape parameters
-    ``p`` = ``(tau,)`` or ``(wn, zeta)``."""
-    t = np.maximum(np.asarray(t, dtype=float), 0.0)
+#: grid step of the response simulation, s: an input change is seen up to this late (mean half)
+GRID_S = 0.00025
+
+
+def _discrete(model: str, shape: tuple[float, ...], dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Unit-gain ``model`` discretised exactly for a held input (zero-order hold) at ``dt``."""
     if model == FIRST_ORDER:
-        (tau,) = p
-        return -np.expm1(-t / tau)
+        (tau,) = shape
+        a = math.exp(-dt / tau)
+        return np.array([0.0, 1.0 - a]), np.array([1.0, -a])
     if model == SECOND_ORDER:
-        wn, zeta = p
-        zeta = min(zeta, 0.999)
-        wd = wn * math.sqrt(1.0 - zeta * zeta)
-        e = np.exp(-zeta * wn * t)
-        return 1.0 - e * (np.cos(wd * t) + zeta / math.sqrt(1.0 - zeta * zeta) * np.sin(wd * t))
+        wn, zeta = shape
+        num, den, _ = cont2discrete(([wn * wn], [1.0, 2.0 * zeta * wn, wn * wn]), dt, method="zoh")
+        return np.atleast_1d(np.squeeze(num)), np.asarray(den, float)
     raise ValueError(f"model: expected {FIRST_ORDER!r} or {SECOND_ORDER!r}, got {model!r}")
 
 
 def _step_basis(t_u: np.ndarray, u: np.ndarray, t_y: np.ndarray, model: str, shape: tuple[float, ...],
                 delay_s: float) -> np.ndarray:
     """Unit-gain response at ``t_y`` to ``u`` (value ``u[k]`` from ``t_u[k]`` on, ``u[0]`` before
-    ``t_u[0]`` and in steady state there)."""
-    du = np.diff(u, prepend=0.0)
-    keep = du != 0.0
-    keep[0] = True
-    tk, dk = t_u[keep], du[keep]
-    out = np.full(t_y.shape, dk[0])            # the initial level, settled
-    tk, dk = tk[1:], dk[1:]
-    if tk.size == 0:
-        return out
-    # chunks keep the (n_y, n_steps) matrix small
-    for i in range(0, tk.size, 512):
-        s = step_response(t_y[:, None] - tk[None, i:i + 512] - delay_s, model, shape)
-        out = out + s @ dk[i:i + 512]
-    return out
+    ``t_u[0]`` and in steady state there), delayed by ``delay_s``: simulated on a fine grid
+    (:data:`GRID_S`) from 1 s before the first input or output time, the delay applied by
+    interpolation (smooth in ``delay_s``)."""
+    # a grid that does not move with the delay (else the delay would cancel out); delays <= 1 s
+    t0 = min(float(t_u[0]), float(t_y[0])) - 1.0
+    grid = np.arange(t0, float(t_y[-1]) + 2 * GRID_S, GRID_S)
+    idx = np.searchsorted(t_u, grid, side="right") - 1
+    ug = u[np.clip(idx, 0, None)]
+    b, a = _discrete(model, shape, GRID_S)
+    x, _ = lfilter(b, a, ug, zi=lfilter_zi(b, a) * ug[0])
+    return np.interp(t_y - delay_s, grid, x)
 
 
 def model_response(t_u: np.ndarray, u: np.ndarray, t_y: np.ndarray, fit: ResponseFit,
@@ -214,8 +213,8 @@ def fit_response(t_u: np.ndarray, u: np.ndarray, t_y: np.ndarray, y: np.ndarray,
 
     lo_d, hi_d = delay_bounds_s
     # coarse grid for the starting point
-    taus = np.geomspace(tau_bounds_s[0], tau_bounds_s[1], 24)
-    delays = [float(delay_s)] if delay_s is not None else list(np.linspace(lo_d, hi_d, 16))
+    taus = np.geomspace(tau_bounds_s[0], tau_bounds_s[1], 16)
+    delays = [float(delay_s)] if delay_s is not None else list(np.linspace(lo_d, hi_d, 13))
     best = (math.inf, None)
     for tau in taus:
         shapes = [(tau,)] if model == FIRST_ORDER else [(2 * z / tau, z) for z in (0.4, 0.6, 0.8)]
