@@ -311,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "identify":
             from companion.identify.run import identify_main
             extra = {"link.url": args.connect} if args.connect else {}
-            return asyncio.run(identify_main(args, load_cfg(args, extra)))
+            return asyncio.run(identify_main(args, load_cfg(args, extra), open_recorder))
         handler = getattr(args, "handler", None)
         if handler is not None:             # a plugin's sub-command
             return handler(args)

@@ -7,14 +7,15 @@ What is measured and which key it sets (each with a one-sigma uncertainty and it
   two directions. The split itself is not observable without a common clock (TIMESYNC's offset
   assumes it symmetric); only the sum is written.
 * Rate loop per axis, from the body-rate setpoints sent to the rates in ATTITUDE (each sample's own
-  PX4 stamp mapped to the companion clock with its least-queued reception,
+  PX4 stamp mapped to the companion clock at the typical age it arrives with,
   :func:`~.fit.stamp_offset_s`): a first-order lag ``tau`` after a dead time ``D`` with unit gain
   (PX4's rate integrator), and a second-order model beside it (chosen where it explains clearly
   more). ``D`` is the whole setpoint -> response delay; ``D - latency`` is the rate loop's own dead
   time (``controller.lateral.rate_delay_s``; up link, PX4's scheduling, gyro filter and motor lag
   are in it together and not separable further); ``controller.lateral.rate_tau_s`` = ``tau``
   (pitch, roll). ``controller.vehicle.rate_tau_s`` (the paper-mode model, no dead time of its own)
-  is the first-order lag fitted with the dead time fixed to the link latency.
+  is, where the second order is chosen, its equivalent lag ``2 zeta / wn``, else the first-order
+  lag fitted with the dead time fixed to the link latency.
 * Thrust: the sent collective -> the IMU's specific force along body -z (``-acc_z``, which is the
   rotor thrust per mass, ``K T_felt``, plus body-z drag fitted as ``c * v_down``): gain ``K`` (m/s^2
   per unit), lag and delay. ``controller.vehicle.hover_thrust_norm = g / K`` (level, out of ground
@@ -55,6 +56,24 @@ NOISE_FLOORS = {"touchdown.range_std_m": 0.002, "estimator.kf_height_std_m": 0.0
                 "controller.lateral.obs_vel_std_m_s": 0.01}
 #: a second-order rate model is chosen when its residual variance is below this fraction of the first order's
 SECOND_ORDER_GAIN = 0.7
+
+
+#: a fit whose residual is within this factor of the output's white noise explains all but the noise
+NOISE_RATIO = 1.5
+
+
+def adequate(fit: ResponseFit, min_r2: float, noise: float) -> bool:
+    """A fit is good when it explains ``min_r2`` of the output variance, or when what it leaves is
+    the sensor's noise (residual <= :data:`NOISE_RATIO` x its white noise in the hover): a small,
+    safe excitation on a noisy sensor (PX4 SIH's IMU: 0.56 m/s^2) gives a low r2 with a precise fit."""
+    return fit.r2 >= min_r2 or (math.isfinite(noise) and fit.rmse <= NOISE_RATIO * noise)
+
+
+def _hover_noise(sig: "Signals", blocks: dict[str, tuple[float, float]], stream: str, col: int) -> float:
+    if "hover" not in blocks:
+        return math.nan
+    w = _window(getattr(sig, stream), *blocks["hover"])
+    return white_noise_std(w[:, col]) if w.shape[0] >= 5 else math.nan
 
 
 @dataclass
@@ -196,8 +215,10 @@ def analyse(d: FlightData, cfg: IdentifyConfig, rangefinder_z_m: float) -> Ident
         _set(res, "controller.lateral.thrust_delay_s", dead + tf.tau_s, math.hypot(tf.std["delay_s"], tf.std["tau_s"]))
         _set(res, "touchdown.thrust_lag_s", lat0 + dead + 2 * tf.tau_s,
              math.hypot(tf.std["delay_s"], 2 * tf.std["tau_s"]))
-        if tf.r2 < cfg.min_r2:
-            res.refused.append(f"thrust response fit explains {tf.r2:.2f} of the variance < {cfg.min_r2}")
+        noise = _hover_noise(sig, d.blocks, "imu", 4)
+        if not adequate(tf, cfg.min_r2, noise):
+            res.refused.append(f"thrust response fit explains {tf.r2:.2f} of the variance < {cfg.min_r2} "
+                               f"and its residual {tf.rmse:.3g} exceeds {NOISE_RATIO} x the IMU noise {noise:.3g}")
         if hover * sk / k / hover > cfg.max_hover_rel_std:
             res.refused.append(f"hover thrust uncertain by {100 * sk / k:.1f} % > {100 * cfg.max_hover_rel_std:.1f} %")
         px4 = d.px4_params.get("MPC_THR_HOVER")
@@ -226,15 +247,22 @@ def analyse(d: FlightData, cfg: IdentifyConfig, rangefinder_z_m: float) -> Ident
         better = so.rmse ** 2 < SECOND_ORDER_GAIN * fo.rmse ** 2
         res.measured[f"{name}_rate_model"] = SECOND_ORDER if better else FIRST_ORDER
         best = so if better else fo
-        if best.r2 < cfg.min_r2:
-            res.refused.append(f"{name} rate response fit explains {best.r2:.2f} of the variance < {cfg.min_r2}")
+        noise = _hover_noise(sig, d.blocks, "att", 5 + AXES.index(name))
+        if not adequate(best, cfg.min_r2, noise):
+            res.refused.append(f"{name} rate response fit explains {best.r2:.2f} of the variance < {cfg.min_r2} "
+                               f"and its residual {best.rmse:.3g} exceeds {NOISE_RATIO} x the rate noise {noise:.3g}")
         if name != "yaw" and fo.rel_std("tau_s") > cfg.max_rel_std:
             res.refused.append(f"{name} rate-loop lag uncertain by {100 * fo.rel_std('tau_s'):.0f} % "
                                f"> {100 * cfg.max_rel_std:.0f} %")
     if all(n in rf for n in AXES):
         _set(res, "controller.vehicle.rate_tau_s", 0.0)
-        res.values["controller.vehicle.rate_tau_s"] = [rf[f"{n}_fo"].tau_s for n in AXES]
-        res.std["controller.vehicle.rate_tau_s"] = [rf[f"{n}_fo"].std["tau_s"] for n in AXES]
+        # the paper-mode lag: where the second order is chosen its equivalent lag 2 zeta / wn (its
+        # step response's mean delay), else the first order after the link latency. On the SITL's
+        # yaw (~20 % overshoot) the latter read 0.26 s and the landing's touchdown attitude error
+        # doubled (0.76 -> 1.57 mrad, 3 seeds) against 0.18 s
+        pick = [rf[f"{n}_so"] if res.measured[f"{n}_rate_model"] == SECOND_ORDER else rf[f"{n}_fo"] for n in AXES]
+        res.values["controller.vehicle.rate_tau_s"] = [f.tau_s for f in pick]
+        res.std["controller.vehicle.rate_tau_s"] = [f.std["tau_s"] for f in pick]
         r, p = rf["roll"], rf["pitch"]
         res.values["controller.lateral.rate_tau_s"] = [p.tau_s, r.tau_s]     # (pitch, roll)
         res.std["controller.lateral.rate_tau_s"] = [p.std["tau_s"], r.std["tau_s"]]

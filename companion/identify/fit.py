@@ -340,11 +340,12 @@ def round_trip(t_send_s: np.ndarray, t_px4_s: np.ndarray, t_recv_s: np.ndarray) 
 
 
 def stamp_offset_s(t_px4_s: np.ndarray, t_rx_s: np.ndarray) -> float:
-    """Companion receive time minus autopilot stamp, its low (2nd percentile) value: the clock
-    offset plus the down-link latency of the samples that waited least (the rest queued behind
-    other frames). Maps a sample's own stamp to the companion clock without the queueing jitter."""
+    """Companion receive time minus autopilot stamp, its median: the clock offset plus the typical
+    age of a sample when it arrives (down link, the autopilot's own pipeline, queueing). Maps a
+    sample's own stamp to the companion clock at the delay the companion typically sees it with,
+    without the jitter of each reception. The minimum age itself is not observable."""
     d = np.asarray(t_rx_s, float) - np.asarray(t_px4_s, float)
     d = d[np.isfinite(d)]
     if d.size == 0:
         raise ValueError("stamp_offset_s: no samples")
-    return float(np.percentile(d, 2.0))
+    return float(np.median(d))

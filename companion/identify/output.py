@@ -28,7 +28,7 @@ _BARE = re.compile(r"^[A-Za-z0-9_-]+$")
 SOURCES = {
     "controller.latency_s": "TIMESYNC round trip (up + down link), median",
     "controller.vehicle.hover_thrust_norm": "g / thrust gain (IMU -acc_z per unit collective, hover + steps)",
-    "controller.vehicle.rate_tau_s": "rate doublets: first-order lag after the link latency (roll, pitch, yaw)",
+    "controller.vehicle.rate_tau_s": "rate doublets: lag (2 zeta/wn of the second order where chosen, else first order after the link; roll, pitch, yaw)",
     "controller.lateral.rate_tau_s": "rate doublets: first-order lag after a dead time (pitch, roll)",
     "controller.lateral.rate_delay_s": "rate doublets: dead time beyond the link latency (roll/pitch mean)",
     "controller.lateral.thrust_delay_s": "collective steps: dead time beyond the link + thrust lag",

@@ -44,12 +44,13 @@ def finish(cfg: AppConfig, data: FlightData, out: str | None, report_dir: str | 
     return EXIT_OK, res, f"identified in {data.air_time_s():.1f} s of OFFBOARD" + (f": wrote {out}" if out else "")
 
 
-async def identify_main(args: argparse.Namespace, cfg: AppConfig) -> int:
+async def identify_main(args: argparse.Namespace, cfg: AppConfig, open_recorder: Any) -> int:
+    """The ``identify`` sub-command; ``open_recorder`` is ``companion.cli.open_recorder`` (passed
+    in: this module does not import the CLI)."""
     from companion.clock import MonotonicClock
     from companion.identify.procedure import IdentifyMission, identify_preflight
     from companion.link.budget import budget_for_config
     from companion.link.factory import open_link
-    from companion.cli import open_recorder
 
     cfg = identify_config(cfg)
     if cfg.link.backend != "pymavlink":

@@ -46,7 +46,7 @@ def test_without_the_harness_help_still_works(monkeypatch, capsys):
         cli.main(["--help"])
     assert ei.value.code == 0
     out = capsys.readouterr().out
-    assert "{fly,replay,report,params,config}" in out
+    assert "{fly,identify,replay,report,params,config}" in out
 
 
 def test_a_plugin_whose_module_is_gone_is_skipped(monkeypatch):
