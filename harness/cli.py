@@ -36,10 +36,17 @@ def _add_demo(sub: Any) -> None:
                       help="the paper's height+attitude-only controller (no horizontal position channels)")
     demo.add_argument("--compare", action="store_true", help="run with and without RC and compare")
     demo.add_argument("--mismatch", choices=["none", "paper"], default="none",
-                      help="paper: true mass +20%%, inertia -15%%, thrust coefficient -10%%, 5 mm CoM offset")
+                      help="paper: true mass +20%%, inertia -15%%, thrust coefficient -10%%, 5 mm CoM offset "
+                           "(relative to the --vehicle's airframe)")
     demo.add_argument("--wind", type=float, default=0.0, help="steady wind speed (m/s)")
     demo.add_argument("--gust", type=float, default=0.0, help="gust standard deviation (m/s)")
     demo.add_argument("--latency-ms", type=float, default=10.0, help="companion -> PX4 link latency")
+    demo.add_argument("--telemetry-latency-ms", type=float, default=0.0,
+                      help="PX4 -> companion link latency (ms; the SITL delays every byte it sends)")
+    demo.add_argument("--vehicle", metavar="FILE|NAME",
+                      help="the SITL's airframe from a vehicle file, or a shipped example's name (nominal, "
+                           "sih_quadx, heavy_3kg, racer); the companion is told its spec-sheet values "
+                           "(mass, inertia, arm, hover thrust, gear, rangefinder mount) under --config/--set")
     demo.add_argument("--json", action="store_true", help="print the figures as one JSON object on the last line")
     demo.add_argument("--campaign-run", metavar="SEED:INDEX",
                       help="replay run INDEX of `companion campaign --seed SEED` bit for bit")

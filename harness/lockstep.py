@@ -46,6 +46,8 @@ class DemoOptions:
     noise: bool = True
     max_sim_s: float = 60.0
     start: str = "hover"            # hover: takeover above the slope; ground: full mission from the ground
+    vehicle: Any = None             # sitl.vehicle_file.VehicleFile of the SITL's airframe (None: the paper's)
+    telemetry_latency_ms: float = 0.0  # PX4 -> companion link latency
 
 
 @dataclass
@@ -73,7 +75,10 @@ DEFAULT_PARAMS_FILE = firmware_params.path(firmware_params.ALL_PARAMS)
 
 
 def build_sim(opts: DemoOptions, param_overrides: dict[str, float] | None = None):
-    nominal = paper_vehicle()
+    """The SITL of one lockstep landing: ``opts.vehicle``'s airframe (the paper's without one) and
+    its PX4 parameters after the shipped parameter file, then ``param_overrides``."""
+    vf = opts.vehicle
+    nominal = vf.vehicle if vf is not None else paper_vehicle()
     true = mismatch_paper(nominal) if opts.mismatch == "paper" else None
     kw: dict[str, Any] = dict(nominal=nominal, true=true, slope_roll_deg=opts.slope_roll_deg,
                               slope_pitch_deg=opts.slope_pitch_deg, start=opts.start,
@@ -88,8 +93,11 @@ def build_sim(opts: DemoOptions, param_overrides: dict[str, float] | None = None
             kw["sensor_noise"] = False
     plant_cfg = PlantConfig(**{k: v for k, v in kw.items() if k in names})
     params_file = str(DEFAULT_PARAMS_FILE) if DEFAULT_PARAMS_FILE.is_file() else None
+    overrides = dict(vf.px4_params) if vf is not None else {}
+    overrides.update(param_overrides or {})
     return Simulation(SimConfig(plant=plant_cfg, seed=opts.seed, latency_ms=opts.latency_ms,
-                                params_file=params_file, param_overrides=dict(param_overrides or {})))
+                                telemetry_latency_ms=opts.telemetry_latency_ms,
+                                params_file=params_file, param_overrides=overrides))
 
 
 def _truth_height(sim) -> float:

@@ -34,12 +34,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="hover: armed in Hold above the landing point; ground: disarmed next to it")
     g.add_argument("--seed", type=int, default=0, help="random seed (disturbances, sensor noise)")
     g.add_argument("--mismatch", choices=("none", "paper"), default="none",
-                   help="true plant differs from the nominal one as in the paper")
+                   help="true plant differs from the nominal one (the --vehicle's) as in the paper")
     g.add_argument("--wind", type=float, default=0.0, help="steady wind, north component (m/s)")
     g.add_argument("--wind-east", type=float, default=0.0, help="steady wind, east component (m/s)")
     g.add_argument("--gust", type=float, default=0.0, help="gust std per axis (m/s)")
     g.add_argument("--latency-ms", type=float, default=0.0,
                    help="companion -> autopilot link latency (ms)")
+    g.add_argument("--telemetry-latency-ms", type=float, default=0.0,
+                   help="autopilot -> companion latency of the Onboard/API link (ms)")
+    g.add_argument("--vehicle", metavar="FILE|NAME",
+                   help="vehicle file (TOML: mass, inertia, rotors, gear, rangefinder, PX4 parameters) or "
+                        "the name of a shipped example (nominal, sih_quadx, heavy_3kg, racer); default: "
+                        "the paper's airframe. Its [px4] parameters apply after --params, before --param")
     g.add_argument("--params", metavar="FILE", help="QGC/PX4 .params file to load at start")
     g.add_argument("--param", metavar="NAME=VALUE", action="append", default=[],
                    help="set one parameter (repeatable; applied after --params)")
@@ -117,13 +123,16 @@ def _make_sim(args):
     from sitl.plant import PlantConfig
     from sitl.sim import SimConfig, Simulation
     from sitl.vehicle import mismatch_paper, paper_vehicle
+    from sitl.vehicle_file import load_vehicle
 
-    nominal = paper_vehicle()
+    vfile = load_vehicle(args.vehicle) if args.vehicle else None   # ValueError names file and key
+    nominal = vfile.vehicle if vfile is not None else paper_vehicle()
     pc = PlantConfig(nominal=nominal, true=mismatch_paper(nominal) if args.mismatch == "paper" else None,
                      slope_roll_deg=args.slope_roll_deg, slope_pitch_deg=args.slope_pitch_deg,
                      start=args.start, start_height_m=args.height,
                      wind_ned_m_s=(args.wind, args.wind_east, 0.0), gust_std_m_s=args.gust)
-    overrides = dict(_parse_param(p) for p in args.param)
+    overrides = dict(vfile.px4_params) if vfile is not None else {}
+    overrides.update(_parse_param(p) for p in args.param)
     key = None
     if args.signing_key:
         from mavcommon.signing import load_key_file
@@ -131,7 +140,8 @@ def _make_sim(args):
     elif args.allow_unsigned:
         raise ValueError("--allow-unsigned needs --signing-key")
     return Simulation(SimConfig(plant=pc, seed=args.seed, latency_ms=args.latency_ms,
-                                params_file=args.params, param_overrides=overrides,
+                                telemetry_latency_ms=args.telemetry_latency_ms, params_file=args.params,
+                                param_overrides=overrides,
                                 signing_key=key, signing_require=not args.allow_unsigned,
                                 signing_clock="wall"))
 

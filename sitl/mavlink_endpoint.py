@@ -92,9 +92,11 @@ class MavlinkEndpoint(TelemetryBuilders, MavlinkCommands, ParamProtocol):
     ``commander``, ``params``, ``rate_ctrl``, ``allocator``, ``range_limits_m``.
     """
 
-    def __init__(self, ctx, latency_s: float = 0.0) -> None:
+    def __init__(self, ctx, latency_s: float = 0.0, telemetry_latency_s: float = 0.0) -> None:
         self.ctx = ctx
-        self.latency_s = float(latency_s)
+        self.latency_s = float(latency_s)  #: peer -> autopilot latency of every link, s
+        #: autopilot -> peer latency of the Onboard links, us (whole microseconds of sim time)
+        self.telemetry_latency_us = int(round(float(telemetry_latency_s) * 1e6))
         self.ports: dict[str, Port] = {}
         self.pending = False  #: some port has queued input
         self.rx_due_s = math.inf  #: earliest delivery time of the queued input (when pending)
@@ -199,7 +201,11 @@ class MavlinkEndpoint(TelemetryBuilders, MavlinkCommands, ParamProtocol):
         self.rx_due_s = due
 
     def emit(self, now_us: int) -> None:
-        """Send what is due now: queued STATUSTEXTs, an extra HEARTBEAT, streams, PARAM_VALUEs."""
+        """Send what is due now: delayed frames whose telemetry latency has passed, queued
+        STATUSTEXTs, an extra HEARTBEAT, streams, PARAM_VALUEs."""
+        for p in self.ports.values():
+            if p._tx_delayed:
+                p._release(now_us)
         if self._statustext_queue:
             q, self._statustext_queue = self._statustext_queue, []
             for sev, text in q:

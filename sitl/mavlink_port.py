@@ -3,7 +3,8 @@
 Like one PX4 ``mavlink`` instance (src/modules/mavlink/mavlink_main.cpp in PX4-Autopilot): its own
 parser, sequence counter, signing link id and stream rates (MAV_CMD_SET_MESSAGE_INTERVAL). Received
 bytes wait out the simulated link latency; a datagram's partial frame at its end is discarded
-instead of being joined to the next datagram.
+instead of being joined to the next datagram. On an Onboard link the frames the autopilot sends wait
+out the telemetry latency (``MavlinkEndpoint.telemetry_latency_us``) before they reach the receiver.
 """
 
 from __future__ import annotations
@@ -87,6 +88,10 @@ class Port:
         self._param_queue: collections.deque[int] = collections.deque()
         self.peer: tuple[int, int] | None = None  # (sysid, compid) of the last HEARTBEAT seen
         self.stats = collections.Counter()
+        # autopilot -> peer latency (us) of this link: the telemetry latency on Onboard links (the
+        # companion's), none on Normal (GCS) ones; frames wait in _tx_delayed until they are due
+        self.tx_latency_us = int(endpoint.telemetry_latency_us) if mode == "onboard" else 0
+        self._tx_delayed: collections.deque[tuple[int, bytes]] = collections.deque()
         # PX4's Mavlink::_rate_mult: every stream but HEARTBEAT runs at interval / rate_mult; a
         # rate-limited front end (sitl.serial_link) lowers it when the streams exceed MAV_x_RATE
         self.rate_mult = 1.0
@@ -160,11 +165,29 @@ class Port:
 
     def _transmit(self, fn: Callable[[bytes], None], buf: bytes) -> None:
         self.stats["tx"] += 1
+        if self.tx_latency_us:
+            self._tx_delayed.append((self._ep.ctx.t_us + self.tx_latency_us, buf))
+            return
         try:
             fn(buf)
         except Exception:  # a broken receiver must not stop the autopilot
             self.stats["receiver_errors"] += 1
             log.exception("port %s: receiver raised", self.name)
+
+    def _release(self, now_us: int) -> None:
+        """Hand the delayed frames that are due at ``now_us`` to the receiver, oldest first."""
+        q = self._tx_delayed
+        while q and q[0][0] <= now_us:
+            _, buf = q.popleft()
+            fn = self._receiver
+            if fn is None:
+                self.stats["tx_delayed_dropped"] += 1
+                continue
+            try:
+                fn(buf)
+            except Exception:  # a broken receiver must not stop the autopilot
+                self.stats["receiver_errors"] += 1
+                log.exception("port %s: receiver raised", self.name)
 
     def _deliver(self, t_s: float) -> None:
         q = self._queue

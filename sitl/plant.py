@@ -9,8 +9,8 @@ Model (per physics substep h, forces evaluated at the substep start):
 * motors: first-order lag to ``w_cmd = max(w_min, w_max sqrt(cmd))`` (exact discretisation),
   thrust ``b w^2`` along body -z, times the ground-effect factor (Cheeseman-Bennett,
   ``1 / (1 - (R / 4 z)^2)``, z = vertical height of the CoM above the surface below it, capped at
-  ``ground_effect_max``), rotor torques as documented in ``sitl.vehicle``, levers about the *true*
-  CoM (so a CoM offset makes equal thrusts roll the vehicle);
+  ``ground_effect_max``), rotor torques as documented in ``sitl.vehicle`` (layout '+' or 'x'),
+  levers about the *true* CoM (so a CoM offset makes equal thrusts roll the vehicle);
 * linear drag ``-D (v - v_air)`` in body axes, ``v_air`` = steady wind + gust; gravity; the paper's
   white-noise force/torque xi (``sitl.disturbances``);
 * contact: 9 points -- the 4 feet (``VehicleParams.gear_feet_frd_m``), the 4 rotor hubs and a
@@ -220,6 +220,7 @@ class Plant:
         rot = [(x - cx, y - cy) for (x, y, _z) in veh.rotor_pos_frd_m]
         self._tau_x_lever = tuple(-ry for (_rx, ry) in rot)  # tau_x = sum(-ry_i T_i)
         self._tau_y_lever = tuple(rx for (rx, _ry) in rot)  # tau_y = sum(rx_i T_i)
+        self._yaw_x = veh.layout == "x"  # reaction torques: '+' rotors 1, 3 CCW; 'x' rotors 1, 2 CCW
         pts = list(veh.gear_feet_frd_m) + [(x, y, z) for (x, y, z) in veh.rotor_pos_frd_m] + [_HULL_TOP_FRD_M]
         self._points = tuple((x - cx, y - cy, z - cz) for (x, y, z) in pts)
         self._reach = max(math.sqrt(x * x + y * y + z * z) for (x, y, z) in self._points) + _REACH_MARGIN_M
@@ -514,7 +515,7 @@ class Plant:
         ly0, ly1, ly2, ly3 = self._tau_y_lever
         tx += kt * (lx0 * s0 + lx1 * s1 + lx2 * s2 + lx3 * s3)
         ty += kt * (ly0 * s0 + ly1 * s1 + ly2 * s2 + ly3 * s3)
-        tz += self._kq * (s0 + s2 - s1 - s3)
+        tz += self._kq * ((s0 + s1 - s2 - s3) if self._yaw_x else (s0 + s2 - s1 - s3))
         # aerodynamic drag on the air-relative velocity + thrust -> NED force
         rn, re, rd = vn - an, ve - ae, vd - ad
         dx, dy, dz = self._drag

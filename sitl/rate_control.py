@@ -1,4 +1,4 @@
-"""PX4 multicopter rate controller and control allocator for the '+' quad.
+"""PX4 multicopter rate controller and control allocator for the '+' or 'x' quad.
 
 Rate controller (PX4 ``mc_rate_control`` / ``lib/rate_control/rate_control.cpp``)::
 
@@ -30,8 +30,12 @@ SITL airframe) for roll/pitch and ``SIM_TQ_ACC_Y`` (30 rad/s^2) for yaw::
     tau_x [N m] = u_roll * SIM_TQ_ACC_RP * I_x,   tau_y = u_pitch * SIM_TQ_ACC_RP * I_y,
     tau_z = u_yaw * SIM_TQ_ACC_Y * I_z
 
-(then motor deltas from the '+' geometry: tau_x = l (T4 - T2), tau_y = l (T1 - T3),
-tau_z = (d/b) (T1 - T2 + T3 - T4)). With PX4's default gains that gives a PX4-like rate loop.
+(then motor deltas from the airframe's geometry, :meth:`sitl.vehicle.VehicleParams.torque_matrix`;
+'+': tau_x = l (T4 - T2), tau_y = l (T1 - T3), tau_z = (d/b) (T1 - T2 + T3 - T4); 'x' in PX4's
+quadrotor X numbering). With PX4's default gains that gives a PX4-like rate loop. PX4 itself
+normalises its mix by the airframe's geometry; :func:`sitl.vehicle.px4_torque_acc_per_unit` gives
+the angular acceleration per unit that PX4's normalisation gives an airframe, which is what a
+vehicle file (``sitl.vehicle_file``) sets ``SIM_TQ_ACC_RP`` / ``SIM_TQ_ACC_Y`` to.
 
 Measured closed rate loop (0.5 rad/s steps of the OFFBOARD rate setpoint on ``sitl.plant`` with
 the paper's vehicle hovering, no noise or disturbances, 1 ms physics, 2 ms rate loop, motor tau
@@ -289,17 +293,11 @@ class Allocator:
 
     def __init__(self, vehicle, acc_per_unit_rad_s2=(120.0, 120.0, 30.0),
                  thr_mdl_fac: float = 0.0) -> None:
-        t_max = float(vehicle.max_rotor_thrust_n)
-        kq = float(vehicle.drag_coeff) / float(vehicle.thrust_coeff)
-        com = vehicle.com_offset_frd_m
-        b = np.zeros((4, 4))  # rows: roll torque, pitch torque, yaw torque (N m), collective (norm)
-        yaw_dir = (1.0, -1.0, 1.0, -1.0)  # rotors 1, 3 CCW (reaction +z), 2, 4 CW (sitl.vehicle)
-        for i, (x, y, _z) in enumerate(vehicle.rotor_pos_frd_m):
-            rx, ry = x - com[0], y - com[1]
-            b[0, i] = -ry * t_max
-            b[1, i] = rx * t_max
-            b[2, i] = yaw_dir[i] * kq * t_max
-            b[3, i] = 0.25
+        # rows: roll torque, pitch torque, yaw torque (N m), collective (norm); columns: rotors with
+        # their layout's positions and spin directions (sitl.vehicle)
+        b = np.zeros((4, 4))
+        b[:3] = vehicle.torque_matrix()
+        b[3] = 0.25
         inertia = vehicle.inertia_kg_m2
         self.torque_per_unit_nm = tuple(float(a * j) for a, j in zip(acc_per_unit_rad_s2, inertia))
         scale = np.diag([*self.torque_per_unit_nm, 1.0])

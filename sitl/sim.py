@@ -3,7 +3,9 @@
 Each :meth:`Simulation.step` (``physics_dt_s``, default 1 ms):
 
 1. deliver the companion bytes that are due (written ``latency_ms`` ago or earlier) to their
-   port's parser and handle the messages (commands, setpoints, parameters);
+   port's parser and handle the messages (commands, setpoints, parameters); replies and streams
+   on an Onboard link reach its receiver ``telemetry_latency_ms`` after they were sent (in step 4
+   of the step at or after that time);
 2. on rate-loop ticks (IMU_GYRO_RATEMAX -> every 2 ms by default): read the plant's sensors, then
    commander + land detector (100 Hz), position controller (100 Hz), attitude controller (250 Hz),
    rate controller and allocator;
@@ -58,7 +60,8 @@ class SimConfig:
 
     plant: PlantConfig = field(default_factory=PlantConfig)
     seed: int = 0
-    latency_ms: float = 0.0  # companion -> autopilot link latency
+    latency_ms: float = 0.0  # ms, companion -> autopilot link latency (every link)
+    telemetry_latency_ms: float = 0.0  # ms, autopilot -> companion latency of the Onboard links
     params_file: str | None = None
     physics_dt_s: float = 0.001
     param_overrides: dict = field(default_factory=dict)
@@ -69,8 +72,10 @@ class SimConfig:
     def __post_init__(self) -> None:
         if self.signing_clock not in ("sim", "wall"):
             raise ValueError(f"signing_clock: expected 'sim' or 'wall', got {self.signing_clock!r}")
-        if not (math.isfinite(self.latency_ms) and self.latency_ms >= 0):
-            raise ValueError(f"latency_ms: expected a finite value >= 0, got {self.latency_ms!r}")
+        for name in ("latency_ms", "telemetry_latency_ms"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name}: expected a finite value >= 0, got {v!r}")
         if not (math.isfinite(self.physics_dt_s) and 0 < self.physics_dt_s <= 0.01):
             raise ValueError(f"physics_dt_s: expected in (0, 0.01] s, got {self.physics_dt_s!r}")
 
@@ -124,7 +129,8 @@ class Simulation:
             if getattr(type(self.plant), "sense", None) is Plant.sense else None
         self.est = self._sense()
         self.est_t_us = 0  # sim time (us) at which self.est was sampled
-        self.endpoint = MavlinkEndpoint(self, latency_s=cfg.latency_ms / 1000.0)
+        self.endpoint = MavlinkEndpoint(self, latency_s=cfg.latency_ms / 1000.0,
+                                        telemetry_latency_s=cfg.telemetry_latency_ms / 1000.0)
         self._default_port = self.endpoint.add_port("default", "onboard")
         start = getattr(cfg.plant, "start", "hover")
         p0 = self.est.pos
@@ -184,14 +190,7 @@ class Simulation:
         self.commander.thrust_sp = t_hover
         self.commander._att_sp_thrust = t_hover
         # torque the true plant needs per unit normalised torque, and the collective's torque
-        t_max = true.max_rotor_thrust_n
-        kq = true.drag_coeff / true.thrust_coeff
-        com = true.com_offset_frd_m
-        b = np.zeros((3, 4))
-        for i, (x, y, _z) in enumerate(true.rotor_pos_frd_m):
-            b[0, i] = -(y - com[1]) * t_max
-            b[1, i] = (x - com[0]) * t_max
-            b[2, i] = (1.0, -1.0, 1.0, -1.0)[i] * kq * t_max
+        b = np.array(true.torque_matrix())
         mix = np.array(self.allocator.mix)
         a = b @ mix[:, :3]
         rhs = -(b @ mix[:, 3]) * t_hover

@@ -5,15 +5,30 @@ to the airframe's *geometric centre* (the body-frame origin: the rotor plane's c
 centre of mass sits at ``com_offset_frd_m`` from it (zero for the nominal vehicle), and the plant's
 state position is that of the true centre of mass.
 
-Rotor layout '+' as the paper's eq. (2): rotor 1 front (+x), 2 right (+y), 3 back (-x), 4 left (-y),
-all at ``arm_length_m`` from the geometric centre, in its plane (z = 0). Thrust of rotor i is
-``T_i = thrust_coeff * w_i**2`` along body -z. Torques about the centre of mass (FRD):
+Rotor layout '+' (``layout = "+"``, the default) as the paper's eq. (2): rotor 1 front (+x), 2 right
+(+y), 3 back (-x), 4 left (-y), all at ``arm_length_m`` from the geometric centre, in its plane (z = 0).
+Thrust of rotor i is ``T_i = thrust_coeff * w_i**2`` along body -z. Torques about the centre of mass
+(FRD), in general ``tau_x = sum(-y_i T_i)``, ``tau_y = sum(x_i T_i)``, ``tau_z = sum(s_i d w_i**2)``
+with ``s_i`` = :attr:`VehicleParams.rotor_yaw_sign` (+1: the rotor spins counter-clockwise seen from
+above, its reaction torque on the body is clockwise seen from above = +z in FRD). For '+':
 
 * roll  tau_x = l (T4 - T2)                                  (right side down is positive roll)
 * pitch tau_y = l (T1 - T3)                                  (nose up is positive pitch)
 * yaw   tau_z = drag_coeff (w1**2 + w3**2 - w2**2 - w4**2)   (nose right is positive yaw):
-  rotors 1 and 3 spin counter-clockwise seen from above (their reaction torque on the body is
-  clockwise seen from above = +z in FRD), rotors 2 and 4 clockwise.
+  rotors 1 and 3 spin counter-clockwise seen from above, rotors 2 and 4 clockwise.
+
+Layout 'x' (``layout = "x"``) numbers the rotors as PX4's quadrotor X (airframe 4001 and SIH's
+10040: ``CA_ROTOR0_PX/PY = (1, 1)``, ``CA_ROTOR1 = (-1, -1)``, ``CA_ROTOR2 = (1, -1)``,
+``CA_ROTOR3 = (-1, 1)``, ``CA_ROTOR2_KM = CA_ROTOR3_KM = -0.05``, i.e. rotors 1 and 2 CCW): rotor 1
+front-right, 2 back-left, 3 front-left, 4 back-right, each at ``arm_length_m`` from the geometric
+centre along the diagonals (so the roll and pitch lever is ``l / sqrt(2)``, SIH's ``SIH_L_ROLL``):
+
+* roll  tau_x = (l / sqrt 2) (T2 + T3 - T1 - T4)
+* pitch tau_y = (l / sqrt 2) (T1 + T3 - T2 - T4)
+* yaw   tau_z = drag_coeff (w1**2 + w2**2 - w3**2 - w4**2)
+
+the same signs as SIH's ``generate_force_and_torques`` (``sih.cpp``: ``L_ROLL T_MAX (-u0 + u1 + u2
+- u3)``, ``L_PITCH T_MAX (u0 - u1 + u2 - u3)``, ``Q_MAX (u0 + u1 - u2 - u3)``).
 
 Motor command per rotor in [0, 1] is the fraction of that rotor's maximum thrust (thrust linear in the
 command, PX4 ``THR_MDL_FAC = 0``), so the commanded rotor speed is ``w_max * sqrt(cmd)``.
@@ -34,6 +49,8 @@ GEAR_RADIUS_M = 0.2  # m, horizontal distance of each foot from the geometric ce
 GEAR_DROP_M = 0.12  # m, foot depth below the geometric centre along body +z
 
 Vec3 = tuple[float, float, float]
+
+LAYOUTS = ("+", "x")  # rotor layouts (see the module docstring)
 
 
 def _vec3(value: object, name: str) -> Vec3:
@@ -75,8 +92,11 @@ class VehicleParams:
     gear_feet_frd_m: tuple[Vec3, Vec3, Vec3, Vec3] = field(default_factory=_default_feet)
     rangefinder_pos_frd_m: Vec3 = (0.0, 0.0, 0.05)  # m, mount rel. the geometric centre, FRD; looks along +z
     rotor_radius_m: float = 0.12  # m, rotor radius (ground-effect model)
+    layout: str = "+"  # rotor layout: "+" (paper, eq. 2) or "x" (PX4 quadrotor X numbering); see module docstring
 
     def __post_init__(self) -> None:
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"layout: expected one of {LAYOUTS}, got {self.layout!r}")
         for name in ("mass_kg", "arm_length_m", "thrust_coeff", "drag_coeff", "rotor_speed_max_rad_s",
                      "motor_tau_s", "rotor_radius_m"):
             v = getattr(self, name)
@@ -124,9 +144,31 @@ class VehicleParams:
 
     @property
     def rotor_pos_frd_m(self) -> tuple[Vec3, Vec3, Vec3, Vec3]:
-        """Rotor hub positions rel. the geometric centre, FRD (rotors 1..4 = front, right, back, left)."""
+        """Rotor hub positions rel. the geometric centre, FRD (rotors 1..4; '+': front, right, back,
+        left; 'x': front-right, back-left, front-left, back-right as PX4 numbers them)."""
         a = self.arm_length_m
+        if self.layout == "x":
+            c = a / math.sqrt(2.0)
+            return ((c, c, 0.0), (-c, -c, 0.0), (c, -c, 0.0), (-c, c, 0.0))
         return ((a, 0.0, 0.0), (0.0, a, 0.0), (-a, 0.0, 0.0), (0.0, -a, 0.0))
+
+    @property
+    def rotor_yaw_sign(self) -> tuple[float, float, float, float]:
+        """Sign of each rotor's reaction torque about body +z (+1 = spins counter-clockwise seen from
+        above; PX4's sign of ``CA_ROTORn_KM``): '+' rotors 1, 3 and 'x' rotors 1, 2."""
+        return (1.0, 1.0, -1.0, -1.0) if self.layout == "x" else (1.0, -1.0, 1.0, -1.0)
+
+    def torque_matrix(self, com_frd_m: Vec3 | None = None) -> tuple[tuple[float, ...], ...]:
+        """Body torque (roll, pitch, yaw; N m) per unit motor command of each rotor (rows x 4 rotors):
+        levers about ``com_frd_m`` (default: this vehicle's true CoM), full-command thrust
+        ``T_max`` and reaction torque ``(d / b) T_max``."""
+        cx, cy, _cz = self.com_offset_frd_m if com_frd_m is None else com_frd_m
+        t_max = self.max_rotor_thrust_n
+        kq = self.drag_coeff / self.thrust_coeff
+        pos, sign = self.rotor_pos_frd_m, self.rotor_yaw_sign
+        return (tuple(-(y - cy) * t_max for (_x, y, _z) in pos),
+                tuple((x - cx) * t_max for (x, _y, _z) in pos),
+                tuple(s * kq * t_max for s in sign))
 
 
 def paper_vehicle() -> VehicleParams:
@@ -153,3 +195,33 @@ def mismatch_paper(nominal: VehicleParams) -> VehicleParams:
         thrust_coeff=nominal.thrust_coeff * 0.9,
         com_offset_frd_m=com,  # type: ignore[arg-type]
     )
+
+
+def px4_torque_acc_per_unit(vehicle: VehicleParams) -> tuple[float, float, float]:
+    """Angular acceleration (roll, pitch, yaw; rad/s^2) that one unit of PX4's normalised torque
+    gives ``vehicle``, were its mix normalised as PX4 normalises it.
+
+    PX4 (``ControlAllocationPseudoInverse::updateControlAllocationMatrixScale``, ``MC_AIRMODE`` any)
+    scales the pseudo-inverse's roll and pitch columns so that their squared norm over the rotors
+    that take part is half their count (one scale for both, the larger), and the yaw column so that
+    its largest entry is 1. Since effectiveness x mix = identity, one unit of normalised torque is
+    then ``1 / scale`` N m. This is the value to put into the SITL's ``SIM_TQ_ACC_RP`` /
+    ``SIM_TQ_ACC_Y`` for an airframe flown with PX4's gains as PX4 would fly it (the paper
+    airframe's defaults 120 / 30 are a stand-in for PX4's Iris SITL instead: its own
+    normalisation gives 73 / 7.5).
+    """
+    import numpy as np
+
+    eff = np.zeros((4, 4))
+    eff[:3] = vehicle.torque_matrix(com_frd_m=(0.0, 0.0, 0.0))
+    eff[3] = vehicle.max_rotor_thrust_n
+    mix = np.linalg.pinv(eff)
+
+    def rp_scale(col: np.ndarray) -> float:
+        used = np.abs(col) > 1e-6 * np.max(np.abs(col))
+        return float(math.sqrt(float(col @ col) / (int(used.sum()) / 2.0)))
+
+    s_rp = max(rp_scale(mix[:, 0]), rp_scale(mix[:, 1]))
+    s_y = float(np.max(mix[:, 2]))
+    ix, iy, iz = vehicle.inertia_kg_m2
+    return (1.0 / s_rp / ix, 1.0 / s_rp / iy, 1.0 / s_y / iz)

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from companion.config import AppConfig, load_config, parse_override
+from companion.config import AppConfig, parse_override
 from companion.errors import CompanionError, ConfigError
 from harness.campaign.engine import ClusterSpec, EngineError, n_workers_of, open_client, run_tasks
 from harness.campaign.envelope import (
@@ -57,7 +57,7 @@ from harness.campaign.report import (
     write_parquet,
     write_plots,
 )
-from harness.campaign.run import LandingSpec, RunTask, parse_campaign_run, replay_campaign_run
+from harness.campaign.run import LandingSpec, RunTask, campaign_config, parse_campaign_run, replay_campaign_run
 from harness.metrics import demo_table, json_safe
 
 log = logging.getLogger(__name__)
@@ -133,8 +133,7 @@ def build_variants(args: argparse.Namespace, out: Path) -> tuple[list[Variant], 
     """The sweep's variants (validated: every config is loaded here, before any run)."""
     envelope = load_envelope(args.envelope)
     user_sets = tuple(args.set)
-    overrides = dict(parse_override(s) for s in user_sets)
-    base_cfg = load_config(args.config, overrides)
+    base_cfg = campaign_config(envelope, args.config, user_sets)
     rc = not args.no_rc
     base_file = out / "envelope.toml"
     if not args.sweep:
@@ -163,7 +162,7 @@ def build_variants(args: argparse.Namespace, out: Path) -> tuple[list[Variant], 
             variants.append(Variant(label, _bool(v), envelope, base_cfg, _bool(v), user_sets, base_file))
         else:
             k, val = parse_override(label)
-            cfg = load_config(args.config, {**overrides, k: val})
+            cfg = campaign_config(envelope, args.config, user_sets, {k: val})
             variants.append(Variant(label, val, envelope, cfg, rc, user_sets + (label,), base_file))
     return variants, key
 
@@ -194,8 +193,7 @@ def _replay(args: argparse.Namespace) -> int:
     changed = code_changed_since(load_envelope(args.envelope))
     if changed:
         print(f"companion campaign --replay: warning: {changed}", file=sys.stderr)
-    overrides = dict(parse_override(s) for s in args.set)
-    cfg = load_config(args.config, overrides)
+    cfg = campaign_config(load_envelope(args.envelope), args.config, args.set)
     rec: Any = NullRecorder()
     if args.log:
         from companion.recording.mcap_recorder import McapRecorder
@@ -237,8 +235,9 @@ def _campaign(args: argparse.Namespace) -> int:
     for v in variants:
         v.envelope_file.write_text(dataclasses.replace(v.envelope, code_fingerprint=fingerprint).to_toml())
     indices = range(args.first_index, args.first_index + args.runs)
+    vehicles = {v.label: v.envelope.vehicle_file() for v in variants}
     tasks = [RunTask(LandingSpec(args.seed, i, sample_conditions(args.seed, i, v.envelope), v.envelope.max_sim_s,
-                                 v.rc), v.cfg, v.label, args.timeout_s)
+                                 v.rc, vehicles[v.label]), v.cfg, v.label, args.timeout_s)
              for v in variants for i in indices]
     by_label = {v.label: v for v in variants}
     t_start = time.perf_counter()

@@ -2,7 +2,11 @@
 
 An envelope file has two tables (see ``envelope.toml`` beside this module, the defaults):
 
-* ``[run]``: ``max_sim_s`` -- simulated-time limit of one landing;
+* ``[run]``: ``max_sim_s`` -- simulated-time limit of one landing; ``vehicle`` (optional) -- the
+  SITL's airframe, a vehicle file (:mod:`sitl.vehicle_file`; a relative path is relative to the
+  envelope file) or a shipped example's name (``sih_quadx``); without it the paper's airframe. The
+  factors multiply that vehicle's values, and the companion is told that vehicle
+  (:mod:`harness.vehicles`);
 * ``[conditions]``: ``name = [low, high]`` (uniform on the closed range) or ``name = value``
   (fixed), for every name in :data:`CONDITIONS`; a name left out keeps its default range.
 
@@ -28,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from companion.errors import ConfigError
+from sitl.vehicle_file import is_path_spec, load_vehicle
 
 DEFAULT_ENVELOPE_NAME = "envelope.toml"
 
@@ -47,6 +52,7 @@ CONDITIONS: dict[str, tuple[float, float]] = {
     "gust_std_m_s": (0.0, 10.0),            # m/s
     "noise_scale": (0.0, 20.0),             # -
     "latency_ms": (0.0, 500.0),             # ms
+    "telemetry_latency_ms": (0.0, 500.0),   # ms
     "start_height_m": (0.3, 5.0),           # m (companion mission takeover limits)
     "start_roll_deg": (-30.0, 30.0),        # deg
     "start_pitch_deg": (-30.0, 30.0),       # deg
@@ -75,6 +81,7 @@ class Conditions:
     gust_std_m_s: float
     noise_scale: float
     latency_ms: float
+    telemetry_latency_ms: float
     start_height_m: float
     start_roll_deg: float
     start_pitch_deg: float
@@ -112,12 +119,16 @@ class Envelope:
     code_fingerprint : str, optional
         ``[provenance] code_fingerprint`` of a campaign's written envelope: a replay warns when the
         code differs (then it cannot be bit for bit). Does not affect the draws.
+    vehicle : str, optional
+        ``[run] vehicle``: a vehicle file's path or a shipped example's name (None: the paper's
+        airframe). Does not affect the draws.
     """
 
     ranges: tuple[tuple[str, float, float], ...]
     max_sim_s: float = 40.0
     source: str = "<default>"
     code_fingerprint: str | None = None   # provenance: the code a campaign ran (see code_fingerprint())
+    vehicle: str | None = None            # [run] vehicle: path or example name (None: the paper airframe)
 
     def __post_init__(self) -> None:
         names = tuple(r[0] for r in self.ranges)
@@ -133,6 +144,20 @@ class Envelope:
                 raise ConfigError(f"conditions.{name} = [{lo!r}, {hi!r}]: allowed range [{lim_lo}, {lim_hi}]")
         if not (math.isfinite(self.max_sim_s) and 5.0 <= self.max_sim_s <= 3600.0):
             raise ConfigError(f"run.max_sim_s = {self.max_sim_s!r}: allowed range [5.0, 3600.0]")
+        if self.vehicle is not None and (not isinstance(self.vehicle, str) or not self.vehicle):
+            raise ConfigError(f"run.vehicle = {self.vehicle!r}: expected a file path or an example's name")
+
+    def vehicle_file(self):
+        """The ``[run] vehicle`` as a :class:`sitl.vehicle_file.VehicleFile`, or None.
+
+        Raises
+        ------
+        ConfigError
+            The file is missing or invalid (the message names the key).
+        """
+        if self.vehicle is None:
+            return None
+        return _load_vehicle(self.vehicle)
 
     def range_of(self, name: str) -> tuple[float, float]:
         for n, lo, hi in self.ranges:
@@ -150,7 +175,10 @@ class Envelope:
     def to_toml(self) -> str:
         """TOML text that :func:`load_envelope` reads back to an equal envelope (source aside)."""
         out = [f"# companion campaign envelope (from {self.source})", "", "[run]",
-               f"max_sim_s = {self.max_sim_s!r}", "", "[conditions]"]
+               f"max_sim_s = {self.max_sim_s!r}"]
+        if self.vehicle is not None:
+            out.append(f"vehicle = {_toml_string(self.vehicle)}")
+        out += ["", "[conditions]"]
         for name, lo, hi in self.ranges:
             out.append(f"{name} = {lo!r}" if lo == hi else f"{name} = [{lo!r}, {hi!r}]")
         if self.code_fingerprint:
@@ -172,7 +200,9 @@ def parse_envelope(text: str, source: str = "<string>", base: Envelope | None = 
         Bad TOML, an unknown table or key, a value that is not a number or a [low, high] pair, or
         a range outside the condition's hard limits (the message names the key).
     """
-    return _parse(_loads(text, source), source, default_envelope() if base is None else base)
+    env = _parse(_loads(text, source), source, default_envelope() if base is None else base)
+    env.vehicle_file()   # validate it now, before any run
+    return env
 
 
 def _loads(text: str, source: str) -> dict[str, Any]:
@@ -202,9 +232,13 @@ def _parse(data: dict[str, Any], source: str, base: Envelope | None) -> Envelope
     run = data.get("run", {})
     if not isinstance(run, dict):
         raise ConfigError(f"envelope {source}: run: expected a table")
-    unknown = sorted(set(run) - {"max_sim_s"})
+    unknown = sorted(set(run) - {"max_sim_s", "vehicle"})
     if unknown:
-        raise ConfigError(f"envelope {source}: unknown key(s) {', '.join(unknown)} in run; allowed: max_sim_s")
+        raise ConfigError(f"envelope {source}: unknown key(s) {', '.join(unknown)} in run; "
+                          "allowed: max_sim_s, vehicle")
+    vehicle = run.get("vehicle", base.vehicle if base else None)
+    if vehicle is not None and not isinstance(vehicle, str):
+        raise ConfigError(f"envelope {source}: run.vehicle = {vehicle!r}: expected a string (a path or a name)")
     max_sim_s = run.get("max_sim_s", base.max_sim_s if base else 40.0)
     if isinstance(max_sim_s, bool) or not isinstance(max_sim_s, (int, float)):
         raise ConfigError(f"run.max_sim_s = {max_sim_s!r}: expected a number")
@@ -212,7 +246,7 @@ def _parse(data: dict[str, Any], source: str, base: Envelope | None) -> Envelope
     fp = prov.get("code_fingerprint") if isinstance(prov, dict) else None
     if fp is not None and not isinstance(fp, str):
         raise ConfigError(f"envelope {source}: provenance.code_fingerprint: expected a string")
-    return Envelope(tuple((n, *ranges[n]) for n in CONDITIONS), float(max_sim_s), source, fp)
+    return Envelope(tuple((n, *ranges[n]) for n in CONDITIONS), float(max_sim_s), source, fp, vehicle)
 
 
 def _parse_range(key: str, value: Any) -> tuple[float, float]:
@@ -251,7 +285,23 @@ def load_envelope(path: str | Path | None) -> Envelope:
         raise ConfigError(f"envelope file {p} not found") from None
     except UnicodeDecodeError:
         raise ConfigError(f"envelope file {p}: not UTF-8 text") from None
-    return parse_envelope(text, str(p))
+    env = _parse(_loads(text, str(p)), str(p), default_envelope())
+    v = env.vehicle
+    if v is not None and is_path_spec(v) and not Path(v).is_absolute():
+        env = dataclasses.replace(env, vehicle=str((p.parent / v).resolve()))
+    env.vehicle_file()   # validate it now, before any run
+    return env
+
+
+def _toml_string(text: str) -> str:
+    return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def _load_vehicle(spec: str):
+    try:
+        return load_vehicle(spec)
+    except ValueError as exc:
+        raise ConfigError(f"run.vehicle: {exc}") from None
 
 
 def _stream(seed: int, index: int, name: str) -> np.random.Generator:

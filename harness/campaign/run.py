@@ -12,7 +12,10 @@ How the conditions enter the simulation (:meth:`LandingSpec.build_sim`):
   :class:`sitl.vehicle.VehicleParams`; the companion and PX4's allocator keep the nominal one;
 * wind speed/direction (horizontal, steady) and gust std -> the plant's disturbances;
 * noise scale -> every sensor-noise std and the force/torque noise xi (0 turns them off);
-* latency -> ``SimConfig.latency_ms`` (companion -> PX4);
+* latency -> ``SimConfig.latency_ms`` (companion -> PX4), telemetry latency ->
+  ``SimConfig.telemetry_latency_ms`` (PX4 -> companion);
+* the envelope's ``[run] vehicle`` -> the nominal airframe the factors multiply, its PX4 parameters,
+  and the companion's spec-sheet configuration (:func:`campaign_config`);
 * start height and yaw misalignment -> the hover start the companion takes over from;
 * start attitude / rate kick -> added to the true attitude (roll, pitch) and body rates at the
   first physics step after the landing starts (``t0``), so the landing begins perturbed.
@@ -30,7 +33,7 @@ import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 from companion.config import AppConfig, SlopeConfig
 from harness.campaign.envelope import (
@@ -65,6 +68,7 @@ class LandingSpec:
     conditions: Conditions
     max_sim_s: float = 40.0        # s, simulated-time limit
     rc: bool = True                # robust compensator on
+    vehicle: Any = None            # sitl.vehicle_file.VehicleFile of the envelope's [run] vehicle (None: paper)
 
     # ------------------------------------------------------------------ views
     def app_overrides(self) -> dict[str, Any]:
@@ -83,7 +87,8 @@ class LandingSpec:
         return DemoOptions(slope_roll_deg=c.slope_roll_deg, slope_pitch_deg=c.slope_pitch_deg,
                            height_m=c.start_height_m, seed=c.sim_seed, rc=self.rc, mismatch="none",
                            wind_m_s=c.wind_speed_m_s, gust_m_s=c.gust_std_m_s, latency_ms=c.latency_ms,
-                           noise=c.noise_scale > 0.0, max_sim_s=self.max_sim_s)
+                           noise=c.noise_scale > 0.0, max_sim_s=self.max_sim_s, vehicle=self.vehicle,
+                           telemetry_latency_ms=c.telemetry_latency_ms)
 
     def true_vehicle(self, nominal):
         """The plant's real airframe: ``nominal`` with the mismatch factors and the CoM offset."""
@@ -103,7 +108,7 @@ class LandingSpec:
         from sitl.vehicle import paper_vehicle
 
         c = self.conditions
-        nominal = paper_vehicle()
+        nominal = paper_vehicle() if self.vehicle is None else self.vehicle.vehicle
         base = PlantConfig()
         s = c.noise_scale
         noise = SensorNoise(**{f.name: getattr(base.sensor_noise_std, f.name) * s
@@ -120,8 +125,10 @@ class LandingSpec:
     def build_sim(self, param_overrides: dict[str, float] | None = None):
         from sitl.sim import SimConfig, Simulation
         c = self.conditions
+        overrides = dict(self.vehicle.px4_params) if self.vehicle is not None else {}
+        overrides.update(param_overrides or {})
         return Simulation(SimConfig(plant=self.plant_config(), seed=c.sim_seed, latency_ms=c.latency_ms,
-                                    param_overrides=dict(param_overrides or {})))
+                                    telemetry_latency_ms=c.telemetry_latency_ms, param_overrides=overrides))
 
     def kick(self) -> "StartKick":
         c = self.conditions
@@ -193,8 +200,28 @@ def demo_options_for(seed: int, index: int, envelope: Envelope | str | Path | No
     """
     check_seed_index(seed, index)
     env = _envelope(envelope)
-    spec = LandingSpec(seed, index, sample_conditions(seed, index, env), env.max_sim_s, rc)
+    spec = LandingSpec(seed, index, sample_conditions(seed, index, env), env.max_sim_s, rc, env.vehicle_file())
     return spec.app_overrides(), spec
+
+
+def campaign_config(envelope: Envelope, config: str | None, sets: Iterable[str] = (),
+                    extra: dict[str, Any] | None = None) -> AppConfig:
+    """The companion's configuration of a campaign: ``--config`` and ``--set`` (then ``extra``), over
+    the spec-sheet values of the envelope's ``[run] vehicle`` if it has one (:mod:`harness.vehicles`).
+
+    Raises
+    ------
+    ConfigError
+        A bad file, override or vehicle.
+    """
+    from companion.config import load_config, parse_override
+    overrides = dict(parse_override(s) for s in sets)
+    overrides.update(extra or {})
+    vf = envelope.vehicle_file()
+    if vf is not None:
+        from harness.vehicles import layered_overrides
+        overrides = layered_overrides(vf, config, overrides)
+    return load_config(config, overrides)
 
 
 def replay_campaign_run(seed: int, index: int, envelope: Envelope | str | Path | None, cfg: AppConfig, *,
