@@ -7,8 +7,8 @@ would copy from the same sheet, :func:`companion_overrides`:
 * ``controller.vehicle.mass_kg``, ``.inertia_kg_m2``, ``.arm_length_m`` -- as written;
 * ``controller.vehicle.hover_thrust_norm`` -- ``m g / (4 b w_max^2)`` from the thrust constants,
   to 3 decimals (as one writes it by hand; 0.549 for the paper airframe);
-* ``gear.radius_m``, ``gear.height_m``, ``gear.layout`` -- from the four feet, about the CoM
-  (the companion's gear model is four feet symmetric about the CoM: anything else is refused);
+* ``gear.radius_m``, ``gear.height_m``, ``gear.layout`` -- from the four feet, about the CoM, to
+  0.1 mm (the companion's gear model is four feet symmetric about the CoM: anything else is refused);
 * ``estimator.rangefinder_pos_frd_m`` -- the mount, relative to the CoM.
 
 What the sheet does not say -- the rate-loop lags, the latencies, the thrust delay -- keeps the
@@ -31,8 +31,7 @@ __all__ = ["companion_overrides", "gear_geometry", "layered_overrides", "HOVER_T
 
 HOVER_THRUST_DECIMALS = 3   # hover thrust as a user writes it (MPC_THR_HOVER is given to 2-3 digits)
 _SYMMETRY_TOL_M = 1e-3      # m, feet farther than this from a symmetric set are not the companion's model
-# keys that name the same quantity: a --config that gives one of them replaces the derived value
-_ALTERNATIVES = {"controller.vehicle.hover_thrust_norm": ("controller.vehicle.max_thrust_n",)}
+_LENGTH_DECIMALS = 4        # gear radius and depth to 0.1 mm, as measured with a ruler
 
 
 def gear_geometry(vf: VehicleFile) -> tuple[float, float, str]:
@@ -50,7 +49,7 @@ def gear_geometry(vf: VehicleFile) -> tuple[float, float, str]:
     rel = [(x - cx, y - cy, z - cz) for (x, y, z) in v.gear_feet_frd_m]
     radii = [math.hypot(x, y) for (x, y, _z) in rel]
     depths = [z for (_x, _y, z) in rel]
-    r, h = sum(radii) / 4.0, sum(depths) / 4.0
+    r, h = round(sum(radii) / 4.0, _LENGTH_DECIMALS), round(sum(depths) / 4.0, _LENGTH_DECIMALS)
     ok = max(radii) - min(radii) <= _SYMMETRY_TOL_M and max(depths) - min(depths) <= _SYMMETRY_TOL_M
     layout = ""
     for name, off in (("+", 0.0), ("x", math.pi / 4.0)):
@@ -95,8 +94,7 @@ def _has_dotted(data: dict[str, Any], key: str) -> bool:
 def layered_overrides(vf: VehicleFile, config_path: str | None, later: dict[str, Any]) -> dict[str, Any]:
     """The overrides for ``load_config(config_path, ...)`` that put the vehicle file's values under
     the file at ``config_path`` and under ``later`` (the ``--set`` and command-line overrides):
-    each derived key is dropped where either of them gives it (or an alternative of it), then
-    ``later`` is applied on top.
+    each derived key is dropped where either of them gives it, then ``later`` is applied on top.
 
     Raises
     ------
@@ -106,8 +104,7 @@ def layered_overrides(vf: VehicleFile, config_path: str | None, later: dict[str,
     given = read_toml_file(config_path) if config_path else {}
     out: dict[str, Any] = {}
     for key, value in companion_overrides(vf).items():
-        names = (key, *_ALTERNATIVES.get(key, ()))
-        if any(_has_dotted(given, n) or n in later for n in names):
+        if _has_dotted(given, key) or key in later:
             continue
         out[key] = value
     out.update(later)

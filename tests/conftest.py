@@ -26,7 +26,7 @@ INTEGRATION_MODULES = frozenset({
     "companion/test_campaign.py", "companion/test_demo_cli.py", "companion/test_mission_sitl.py",
     "companion/test_planning.py", "companion/test_px4params.py", "companion/test_replay.py",
     "companion/test_recording.py", "controller/test_ctrl_sitl_loop.py",
-    "sitl/test_mavsdk_client.py", "sitl/test_pymavlink_client.py",
+    "sitl/test_mavsdk_client.py", "sitl/test_pymavlink_client.py", "sitl/test_vehicle_landings.py",
 })
 
 KINDS = ("unit", "integration", "realtime")
