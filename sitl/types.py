@@ -2,7 +2,8 @@
 
 Frames: world NED (z down), body FRD; quaternions scalar-first (w, x, y, z), rotating NED -> FRD
 vectors as MAVLink's ATTITUDE_QUATERNION does (i.e. q maps body vectors into NED: v_ned = R(q) v_frd).
-Rotor layout '+' as the paper's eq. (2): rotor 1 front (+x), 2 right (+y), 3 back (-x), 4 left (-y).
+Rotor layout '+' as the paper's eq. (2): rotor 1 front (+x), 2 right (+y), 3 back (-x), 4 left (-y);
+or 'x' in PX4's quadrotor X numbering (``sitl.vehicle``).
 Motor commands are normalised per rotor in [0, 1]: the fraction of that rotor's maximum thrust
 (PX4 THR_MDL_FAC = 0, thrust linear in command).
 """

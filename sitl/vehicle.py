@@ -43,6 +43,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
+import numpy as np
+
 GRAVITY_M_S2 = 9.80665  # m/s^2, standard gravity (acts along NED +z)
 
 GEAR_RADIUS_M = 0.2  # m, horizontal distance of each foot from the geometric centre
@@ -210,8 +212,6 @@ def px4_torque_acc_per_unit(vehicle: VehicleParams) -> tuple[float, float, float
     airframe's defaults 120 / 30 are a stand-in for PX4's Iris SITL instead: its own
     normalisation gives 73 / 7.5).
     """
-    import numpy as np
-
     eff = np.zeros((4, 4))
     eff[:3] = vehicle.torque_matrix(com_frd_m=(0.0, 0.0, 0.0))
     eff[3] = vehicle.max_rotor_thrust_n
