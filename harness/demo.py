@@ -124,13 +124,13 @@ def _demo_variants(args: argparse.Namespace, cfg, variants, live: Any) -> int:
 
 def _demo_campaign_run(args: argparse.Namespace) -> int:
     """Re-fly one campaign landing from (campaign seed, run index): same conditions, same result."""
+    if getattr(args, "vehicle", None):
+        raise ConfigError("--vehicle: a campaign run flies its envelope's [run] vehicle; leave --vehicle out")
     seed, index = parse_campaign_run(args.campaign_run)
     warn = code_changed_since(load_envelope(args.envelope))
     if warn:
         print(f"warning: {warn}", file=sys.stderr)
     overrides, spec = demo_options_for(seed, index, args.envelope, rc=not args.no_rc)
-    if getattr(args, "vehicle", None):
-        raise ConfigError("--vehicle: a campaign run flies its envelope's [run] vehicle; leave --vehicle out")
     cfg = _load_cfg(args, overrides, spec.vehicle)
     live = open_live(args)
     rec = open_recorder(args.log, cfg, lockstep=True, live=live,

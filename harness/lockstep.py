@@ -47,7 +47,7 @@ class DemoOptions:
     max_sim_s: float = 60.0
     start: str = "hover"            # hover: takeover above the slope; ground: full mission from the ground
     vehicle: Any = None             # sitl.vehicle_file.VehicleFile of the SITL's airframe (None: the paper's)
-    telemetry_latency_ms: float = 0.0  # PX4 -> companion link latency
+    telemetry_latency_ms: float = 0.0  # ms, PX4 -> companion link latency
 
 
 @dataclass
