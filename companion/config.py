@@ -17,6 +17,7 @@ from typing import Any
 
 from companion.errors import ConfigError
 from companion.estimation.estimator import EstimatorConfig
+from companion.estimation.latency import LatencyConfig
 from companion.touchdown import TouchdownConfig
 
 
@@ -186,6 +187,7 @@ class AppConfig:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     gear: GearConfig = field(default_factory=GearConfig)
     touchdown: TouchdownConfig = field(default_factory=TouchdownConfig)
+    latency: LatencyConfig = field(default_factory=LatencyConfig)   # online setpoint -> rate delay estimate
     controller: Any = field(default_factory=_controller_default)
 
     def __post_init__(self) -> None:

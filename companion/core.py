@@ -26,6 +26,7 @@ from typing import Any
 from companion.config import AppConfig
 from companion import touchdown as td
 from companion.estimation.estimator import Estimator, EstimatorConfig
+from companion.estimation.latency import DelayFit, LatencyTracker, rate_delay_from_fit
 from companion.link.base import Sample
 from companion.types import AttitudeSample, RateThrustSetpoint, StateEstimate
 
@@ -54,6 +55,7 @@ class TickResult:
     raw_diag: Any = None          # the controller's Diagnostics (or a small dict)
     fault: str | None = None
     touchdown: dict[str, float] | None = None   # the contact detector's decision, once armed
+    latency: dict[str, float] | None = None     # the online delay fit, on the ticks one is made
 
     @functools.cached_property
     def diag(self) -> dict[str, float]:
@@ -113,6 +115,15 @@ class FlightCore:
         self.planned: tuple[Any, Any] | None = None   # (request, LandingPlan) once computed
         self.engaged = False               # "rewarm" seen: PX4 flies our setpoints (OFFBOARD)
         self._hold_ref: tuple[float, ...] | None = None   # last output reference while holding
+        # online estimate of the rate path's delay (rate setpoint -> ATTITUDE rates), fed to the
+        # controller's delay lines and plan lead when the landing is planned
+        lc = cfg.controller.lateral
+        tau = (lc.rate_tau_s[1] if cfg.controller.lateral_enabled and lc.rate_tau_s is not None
+               else cfg.controller.vehicle.rate_tau_s[0])
+        self.rate_delay_s = lc.rate_delay_s if cfg.controller.lateral_enabled and lc.rate_tau_s is not None else 0.0
+        self.latency_tracker = LatencyTracker(cfg.latency, cfg.loop.period_ns * 1e-9, tau)
+        self.latency_estimate_s: float | None = None   # link latency the latest accepted fit stands for
+        self.latency_used_s: float | None = None       # the one the landing flies with (set at "plan")
 
     # ------------------------------------------------------------------ inputs
     def on_sample(self, sample: Sample, t_ns: int) -> None:
@@ -137,6 +148,7 @@ class FlightCore:
         elif name == "plan":
             # snapshot the filters now for a landing that starts lead_s later; the solve runs in
             # compute_plan (or the mission's plan worker), "land" installs it at a tick boundary
+            self._apply_latency()
             self._request_plan(name, t_s + float(args.get("lead_s", 0.0)))
         elif name == "land":
             # no "plan" before (older logs, direct use): plan from here, t0 = now
@@ -171,6 +183,45 @@ class FlightCore:
             self.phase = Phase.ABORTED
         else:
             raise ValueError(f"unknown core command {name!r}")
+
+    def _apply_latency(self) -> None:
+        """Freeze the online latency estimate for the landing about to be planned: the controller's
+        delay lines switch to it now (during the hover, before t0) and the plan leads by it.
+
+        Only here: the taps of the RC and observer delay lines are part of their loops, and a jump
+        of the modelled delay is a step disturbance of the RC's estimate; during the settle hover
+        it is small (the inputs barely change over a few ticks) and the RC has until t0
+        (``mission.plan_lead_s``) to absorb it, while during the landing the plan's feed-forward
+        lead must stay what its sweep assumed. Within ``latency.deadband_s`` of the configured
+        latency (the fit's spread) the configured one is kept, so a vehicle the configuration
+        describes flies exactly as configured.
+        """
+        if not hasattr(self.controller, "set_latency"):
+            return
+        est = self.latency_estimate_s
+        if (self.cfg.latency.enabled and est is not None
+                and abs(est - self.cfg.controller.latency_s) > self.cfg.latency.deadband_s):
+            self.controller.set_latency(est)
+        self.latency_used_s = self.controller.latency_s
+
+    def _track_latency(self, sp: RateThrustSetpoint, est: StateEstimate) -> dict[str, float] | None:
+        """Feed one tick to the delay fit while PX4 flies our setpoints (hold and landing); the
+        window restarts after a gap."""
+        tr = self.latency_tracker
+        if not (self.engaged and self.phase in (Phase.HOLD, Phase.LANDING) and est.valid):
+            tr.reset()
+            return None
+        r = est.rates_frd_rad_s
+        fit = tr.push((sp.roll_rate_rad_s, sp.pitch_rate_rad_s), (r[0], r[1]))
+        if fit is None:
+            return None
+        ok = tr.accepts(fit)
+        if ok:
+            self.latency_estimate_s = rate_delay_from_fit(fit.delay_s - self.cfg.latency.fit_offset_s, self.rate_delay_s)
+            if self.phase is Phase.HOLD and self.controller.current_plan is None:
+                self._apply_latency()
+        return latency_diag(fit, ok, self.rate_delay_s, self.latency_estimate_s,
+                            getattr(self.controller, "latency_s", self.cfg.controller.latency_s))
 
     def _request_plan(self, what: str, t0_s: float) -> bool:
         """Snapshot the filters for a landing at ``t0_s`` (False: the plan failed, core aborted)."""
@@ -243,6 +294,7 @@ class FlightCore:
             self.phase = Phase.ABORTED
             return TickResult(None, self.phase, est, None, self.fault)
         self.last_setpoint = sp
+        lat_diag = self._track_latency(sp, est) if self.cfg.latency.enabled else None
         self._thrust_hist.append(sp.thrust_norm)
         if self.phase == Phase.LANDING and self.sink_start_s is None and not (
                 self.td_diag and self.td_diag.get("td_stopped")):
@@ -259,8 +311,8 @@ class FlightCore:
             if err is not None:
                 self.fault = err
                 self.phase = Phase.ABORTED
-                return TickResult(None, self.phase, est, diag, err, self.td_diag)
-        return TickResult(sp, self.phase, est, diag, None, self.td_diag)
+                return TickResult(None, self.phase, est, diag, err, self.td_diag, lat_diag)
+        return TickResult(sp, self.phase, est, diag, None, self.td_diag, lat_diag)
 
     # --------------------------------------------------------------- touchdown
     def _touchdown(self, est: StateEstimate, t_s: float) -> str | None:
@@ -400,6 +452,17 @@ class FlightCore:
                 return (f"predicted touchdown error too large: {ch} {math.degrees(val):.1f}° vs "
                         f"reference {math.degrees(ref):.1f}°")
         return None
+
+
+def latency_diag(fit: DelayFit, accepted: bool, rate_delay_s: float, estimate_s: float | None,
+                 used_s: float) -> dict[str, float]:
+    """The ``/latency`` record of one delay fit: the fitted rate-path delay, the link latency it
+    stands for, the estimate in force (NaN before one was accepted), what the controller uses now."""
+    nan = math.nan
+    return {"fit_delay_s": fit.delay_s, "fit_latency_s": fit.delay_s - rate_delay_s, "fit_r2": fit.r2,
+            "fit_excitation_rad_s": fit.excitation_rad_s, "fit_gain_roll": fit.gain[0],
+            "fit_gain_pitch": fit.gain[1] if len(fit.gain) > 1 else nan, "accepted": float(accepted),
+            "estimate_s": nan if estimate_s is None else estimate_s, "used_s": used_s}
 
 
 def _fields(obj: Any) -> dict[str, Any]:

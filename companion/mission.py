@@ -94,6 +94,8 @@ class MissionResult:
     tf_s: float | None = None
     loop: LoopStats = field(default_factory=LoopStats)
     rejected: dict[str, int] = field(default_factory=dict)
+    latency_estimate_s: float | None = None    # online estimate of the link latency (last accepted fit)
+    latency_used_s: float | None = None        # the latency the landing flew with (frozen at its plan)
 
     @property
     def ok(self) -> bool:
@@ -209,6 +211,8 @@ class Mission:
                 "vd_m_s": e.vel_ned_m_s[2], "valid": e.valid})
         if res.diag:
             self.rec.log("/control/diag", t_ns, res.diag)
+        if res.latency is not None:
+            self.rec.log("/latency", t_ns, res.latency)
 
     def _on_timing(self, deadline: int, start: int, end: int, missed: int) -> None:
         if not self._recording:
@@ -289,6 +293,8 @@ class Mission:
                 self._restore_runtime = None
             result.t0_s, result.tf_s = self.core.t0_s, self.core.tf_s
             result.rejected = dict(self.core.estimator.rejected)
+            result.latency_estimate_s = self.core.latency_estimate_s
+            result.latency_used_s = self.core.latency_used_s
         return result
 
     async def _fly(self, takeover: bool, result: MissionResult) -> None:

@@ -24,7 +24,7 @@ from companion.controller.plan import AxisState
 from companion.controller.robust import RobustCompensator, rc_warm_state
 from companion.types import StateEstimate
 
-__all__ = ["Channel", "LateralAxis", "TickInputs", "axis_states_from_estimate", "delayed", "delayed_by_path",
+__all__ = ["Channel", "LateralAxis", "TickInputs", "axis_states_from_estimate", "delayed", "delayed_by_path", "propagate",
            "euler_rates", "lateral_measurement",
            "slope_rise", "warm_channels"]
 
@@ -73,6 +73,18 @@ def delayed_by_path(hist: deque[TickInputs], tap_yaw: DelayTap, tap_att: DelayTa
         g = 1.0 - fr
         a_h, o_h = g * a_h + fr * b_h, g * o_h + fr * q_h
     return a_h, a_r, a_p, a_y, o_h, o_r, o_p, o_y
+
+
+def propagate(pred_c: tuple[float, ...], x1: float, x2: float, hist: deque[TickInputs], first_back: int,
+              steps: int, col: int) -> tuple[float, float]:
+    """A channel's ``(x1, x2)`` ``steps`` periods ahead on its model (``Channel.pred_c``: Ad, Bd), fed
+    the inputs in transit: ``hist[-first_back]``, ``hist[-first_back + 1]``, ... (column ``col``),
+    the entries after the one the observer last used (``first_back`` = its tap's whole ticks)."""
+    a00, a01, a10, a11, b0, b1 = pred_c
+    for j in range(steps):
+        u = hist[-first_back + j][col]
+        x1, x2 = a00 * x1 + a01 * x2 + b0 * u, a10 * x1 + a11 * x2 + b1 * u
+    return x1, x2
 
 
 def euler_rates(p: float, q: float, r: float, roll: float, pitch: float) -> tuple[float, float, float]:

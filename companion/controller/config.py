@@ -385,6 +385,13 @@ class LateralConfig:
     thrust_reserve_norm : float
         Collective thrust the plan leaves below ``limits.thrust_max_norm`` (at the hover thrust the
         height RC measured), normalised.
+    predict_extra_delay : bool
+        When the controller runs with a latency above ``latency_s`` (the online estimate,
+        :meth:`~.pipeline.Controller.set_latency`), the roll and pitch feedback acts on the
+        (angle, rate) state predicted that much further ahead (the rate-lag model fed the inputs
+        already in the delay line): the loop then sees the delay its gains were tuned for, the
+        configured one. Off: the feedback acts on the observer's state (the design without a
+        predictor; on the lockstep SITL it oscillates in hover from ~30 ms and diverges at 40 ms).
     thrust_gain_from_hover : bool
         At ``t0`` take the hover thrust the height RC has found (nominal + its correction) as a
         *gain* error of the thrust (mass, rotor coefficient) and scale the height LQT's input by
@@ -475,6 +482,7 @@ class LateralConfig:
     max_att_accel_rad_s2: float = 8.0
     thrust_reserve_norm: float = 0.08
     thrust_gain_from_hover: bool = True
+    predict_extra_delay: bool = True
     drag_1_s: float = 0.19
     rate_tau_s: tuple[float, float] | None = (0.043, 0.043)
     rate_delay_s: float = 0.022
@@ -507,9 +515,10 @@ class LateralConfig:
                    "height_q_rate", "height_s_rate", "height_rate_window_s",
                    "jerk_weight_s2"):
             set_(self, nm, _nonneg(f"lateral.{nm}", getattr(self, nm)))
-        if not isinstance(self.thrust_gain_from_hover, (bool, np.bool_)):
-            raise ConfigError(f"lateral.thrust_gain_from_hover: expected bool, got {self.thrust_gain_from_hover!r}")
-        set_(self, "thrust_gain_from_hover", bool(self.thrust_gain_from_hover))
+        for nm in ("thrust_gain_from_hover", "predict_extra_delay"):
+            if not isinstance(getattr(self, nm), (bool, np.bool_)):
+                raise ConfigError(f"lateral.{nm}: expected bool, got {getattr(self, nm)!r}")
+            set_(self, nm, bool(getattr(self, nm)))
         for nm in ("rc_order", "plan_iterations"):
             v = getattr(self, nm)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:

@@ -75,13 +75,14 @@ from companion.controller.channels import (
     axis_states_from_estimate,
     delayed,
     delayed_by_path,
+    propagate,
     euler_rates,
     lateral_measurement,
     slope_rise,
     warm_channels,
 )
 from companion.controller.config import CHANNELS, ControllerConfig, PlanError
-from companion.controller.design import ControllerDesign, design_controller
+from companion.controller.design import ControllerDesign, DelayTap, design_controller
 from companion.controller.diagnostics import (
     LATERAL_AXES,
     LATERAL_DIAG_FIELDS,
@@ -101,6 +102,8 @@ from companion.controller.planner import (
     predict_lateral,
 )
 from companion.controller.reference import GearGeometry, Slope
+from companion.controller.robust import delay_taps
+from companion.errors import ConfigError
 from companion.types import RateThrustSetpoint, StateEstimate
 
 __all__ = ["Controller", "Diagnostics", "LandingPlan", "PlanRequest", "PHASE_BEFORE", "PHASE_TRACKING", "PHASE_AFTER",
@@ -154,6 +157,9 @@ class Controller:
         self.observers, self.compensators = d.observers, d.compensators
         self._ch = [Channel(d.observers[ch], d.compensators[ch]) for ch in CHANNELS]
         self._tap = d.tap
+        self._latency_s: float | None = None
+        self._pred_m = 0      # roll / pitch / height feedback on the state this many periods ahead (set_latency)
+        self._pred_cz1 = self._pred_cz = 0.0
         self._rc_enabled = config.rc_enabled
         self._lateral = config.lateral_enabled
         ld = d.lateral
@@ -193,6 +199,53 @@ class Controller:
     @rc_enabled.setter
     def rc_enabled(self, value: bool) -> None:
         self._rc_enabled = bool(value)
+
+    @property
+    def latency_s(self) -> float:
+        """Link latency the delay lines and the plan's lead use now, s (``config.latency_s`` unless
+        :meth:`set_latency` changed it)."""
+        return self._config.latency_s if self._latency_s is None else self._latency_s
+
+    def set_latency(self, latency_s: float) -> None:
+        """Use ``latency_s`` (s, >= 0) instead of ``config.latency_s`` for the RC and observer delay
+        lines (all paths: yaw ``latency``, roll/pitch ``latency + lateral.rate_delay_s``, height
+        ``latency + lateral.thrust_delay_s``) and for the lead of the next plan's rate feed-forward.
+
+        Keeps the filters and the delay line's entries (it is deepened if needed): the new taps
+        read older or newer entries of the same history. Call it where a jump of the modelled
+        delay is harmless, before a plan is requested (the landing's plan and its delay lines then
+        agree for the whole landing).
+
+        Raises
+        ------
+        ConfigError
+            Negative or non-finite latency, or more than 1000 loop periods.
+        """
+        if not (math.isfinite(latency_s) and latency_s >= 0.0) or latency_s * self._config.loop_rate_hz > 1000:
+            raise ConfigError(f"latency_s: expected finite in [0, 1000 loop periods], got {latency_s!r}")
+        dt = self._dt
+        self._latency_s = float(latency_s)
+        self._tap = DelayTap(*delay_taps(latency_s, dt))
+        ticks = self._tap.ticks
+        if self._lateral:
+            lc = self._config.lateral
+            self._tap_att = DelayTap(*delay_taps(latency_s + lc.rate_delay_s, dt))
+            self._tap_z = DelayTap(*delay_taps(latency_s + lc.thrust_delay_s, dt))
+            ticks = max(ticks, self._tap_att.ticks, self._tap_z.ticks)
+            extra = int(round((latency_s - self._config.latency_s) / dt))
+            self._pred_m = min(max(extra, 0), self._tap_att.ticks) if lc.predict_extra_delay else 0
+            # the slope rise cz enters the height observer's input on top of the entries: over the
+            # prediction it is taken constant (its effect on (x1, x2): sum of Ad^j Bd)
+            c = self._ch[0].pred_c
+            e1 = e2 = 0.0
+            for _ in range(min(self._pred_m, self._tap_z.ticks)):
+                e1, e2 = c[0] * e1 + c[1] * e2 + c[4], c[2] * e1 + c[3] * e2 + c[5]
+            self._pred_cz1, self._pred_cz = e1, e2
+        depth = ticks + 2
+        if depth > self._hist.maxlen:
+            old = list(self._hist)
+            self._clear_delay_line(depth)
+            self._hist.extend(old)
 
     @property
     def current_plan(self) -> LandingPlan | None:
@@ -309,9 +362,9 @@ class Controller:
             raise PlanError(f"plan.t0_s: expected finite, got {t0_s!r}")
         y0 = self._outputs(estimate)
         if not self._lateral:
-            return PlanRequest(estimate, float(t0_s), y0)
+            return PlanRequest(estimate, float(t0_s), y0, latency_s=self._latency_s)
         hover_eff = self._hover + (self._ch[0].vr if self._init and self._rc_enabled else 0.0)
-        return PlanRequest(estimate, float(t0_s), y0, self._lateral_state(estimate), hover_eff)
+        return PlanRequest(estimate, float(t0_s), y0, self._lateral_state(estimate), hover_eff, self._latency_s)
 
     def compute_plan(self, req: PlanRequest) -> LandingPlan:
         """Solve the landing plan of a :meth:`plan_request` (heavy: several loop periods, more in
@@ -508,6 +561,18 @@ class Controller:
             use_d = self._rc_enabled
             df = -lf.vr if use_d else 0.0
             dr = -lr.vr if use_d else 0.0
+            m = self._pred_m
+            if m:   # feedback on the (angle, rate) the inputs in transit will have made of it
+                tk = self._tap_att.ticks
+                r1, r2 = propagate(ch1.pred_c, ch1.x1, ch1.x2, self._hist, tk, m, 5)
+                p1, p2 = propagate(ch2.pred_c, ch2.x1, ch2.x2, self._hist, tk, m, 6)
+                u0b = ch1.ff[i] - ch1.k1[i] * r1 - ch1.k2[i] * r2
+                u0c = ch2.ff[i] - ch2.k1[i] * p1 - ch2.k2[i] * p2
+                # height: its own path's inputs (the observer's input is the entry + the slope rise)
+                h1, h2 = propagate(ch0.pred_c, ch0.x1, ch0.x2, self._hist, self._tap_z.ticks, min(m, self._tap_z.ticks), 4)
+                h2 += self._pred_cz * cz_now
+                h1 += self._pred_cz1 * cz_now
+                u0a = ch0.ff[i] - ch0.k1[i] * h1 - ch0.k2[i] * h2
             u0c -= lf.kp[i] * lf.x1 + lf.kv[i] * lf.x2 + lf.kd[i] * df
             u0b -= lr.kp[i] * lr.x1 + lr.kv[i] * lr.x2 + lr.kd[i] * dr
             u0a -= cz_now

@@ -51,6 +51,9 @@ class PlanRequest:
         Lateral mode: the initial state of each axis (``"forward"``, ``"right"``).
     hover_eff : float
         Lateral mode: the RC-corrected hover thrust the plan assumes.
+    latency_s : float or None
+        Link latency the plan's rate feed-forward leads by (with ``lateral.rate_delay_s``); None:
+        ``config.latency_s``. Set from the online estimate (:meth:`Controller.set_latency`).
     """
 
     estimate: StateEstimate
@@ -58,6 +61,7 @@ class PlanRequest:
     y0: tuple[float, float, float, float]
     x0: dict[str, AxisState] | None = None
     hover_eff: float = 0.0
+    latency_s: float | None = None
 
 
 @dataclass(frozen=True, slots=True, eq=False)

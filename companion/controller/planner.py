@@ -56,7 +56,7 @@ def plan_landing(d: ControllerDesign, req: PlanRequest, lateral_rounds: int = LA
     t0_s, y0 = req.t0_s, req.y0
     if d.lateral is not None:
         assert req.x0 is not None
-        return _plan_lateral(d, req.x0, req.hover_eff, t0_s, y0, n, dur, lateral_rounds)
+        return _plan_lateral(d, req.x0, req.hover_eff, t0_s, y0, n, dur, lateral_rounds, req.latency_s)
     ref = plan_landing_reference(y0, d.slope, d.gear, float(t0_s), dur, d.shapes, margin_m=cfg.clearance_margin_m)
     t = t0_s + d.dt * np.arange(n + 1)
     yr, _, _ = ref.evaluate(t)
@@ -67,7 +67,8 @@ def plan_landing(d: ControllerDesign, req: PlanRequest, lateral_rounds: int = LA
 
 
 def _plan_lateral(d: ControllerDesign, x0: dict[str, AxisState], hover_eff: float, t0: float,
-                  y0: tuple[float, float, float, float], n: int, dur: float, rounds: int) -> LandingPlan:
+                  y0: tuple[float, float, float, float], n: int, dur: float, rounds: int,
+                  latency_s: float | None = None) -> LandingPlan:
     """Lateral mode of :func:`plan_landing`: altitude sigmoid + planned attitude histories + coupled LQTs.
 
     The height reference is the altitude sigmoid plus the change of the height above the slope
@@ -130,7 +131,8 @@ def _plan_lateral(d: ControllerDesign, x0: dict[str, AxisState], hover_eff: floa
                          q_att_matched=lc.q_att_matched_1_rad2_s, r=lc.r_s_rad2,
                          s=(lc.s_pos_1_m2, lc.s_vel_s2_m2, lc.s_att_1_rad2, lc.s_rate_s2_rad2),
                          s_tf_fraction=lc.s_tf_fraction, deadline_steps=int(round(lc.correction_deadline_s / dt)),
-                         lead_steps=(cfg.latency_s + lc.rate_delay_s) / dt)
+                         lead_steps=((cfg.latency_s if latency_s is None else latency_s)
+                                     + lc.rate_delay_s) / dt)
     pre, post, post_ang = [], [], []
     for ax, ch in zip(AXES, ("pitch", "roll")):
         st = d.stationary[ch]

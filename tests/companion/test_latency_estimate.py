@@ -1,0 +1,118 @@
+"""Online latency estimate (companion/estimation/latency.py) against signals of a known delay.
+
+The synthetic rate loop is simulated on a time grid 8x finer than the tick: the command is held
+over each tick (as PX4 holds a setpoint), delayed by a continuous dead time (not a multiple of the
+tick) and low-passed by a first-order lag; the "measured" rate is sampled at the ticks with noise.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.errors import ConfigError, DimensionError
+from companion.estimation.latency import (LatencyConfig, LatencyTracker, first_order_response, fit_dead_time,
+                                          rate_delay_from_fit)
+
+DT = 0.004
+TAU = 0.043
+
+
+def _rate_loop(cmd: np.ndarray, delay_s: float, tau_s: float, sub: int = 8) -> np.ndarray:
+    """Rate at each tick of a first-order lag ``tau`` fed the tick-held command ``delay_s`` late."""
+    h = DT / sub
+    y = np.empty(len(cmd))
+    x = float(cmd[0])
+    for k in range(len(cmd)):
+        y[k] = x
+        for j in range(sub):
+            i = math.floor((k * DT + j * h - delay_s) / DT + 1e-9)
+            x += h / tau_s * (cmd[min(max(i, 0), len(cmd) - 1)] - x)
+    return y
+
+
+def _command(rng: np.random.Generator, n: int) -> np.ndarray:
+    """A closed-loop-like rate command: a wandering low-frequency part plus tick-level chatter."""
+    slow = np.cumsum(rng.normal(0.0, 0.05, n))
+    slow -= np.convolve(slow, np.ones(50) / 50, "same")
+    return slow + rng.normal(0.0, 0.1, n)
+
+
+@pytest.mark.parametrize("delay_s", [0.0, 0.0107, 0.0333, 0.05, 0.0617, 0.09])
+def test_fit_recovers_a_known_dead_time_within_2_ms(delay_s):
+    rng = np.random.default_rng(1)
+    cmd = np.column_stack([_command(rng, 500), _command(rng, 500)])
+    meas = np.column_stack([_rate_loop(cmd[:, i], delay_s, TAU) for i in range(2)])
+    meas += rng.normal(0.0, 0.01, meas.shape)
+    fit = fit_dead_time(cmd, meas, DT, TAU, 0.15)
+    assert abs(fit.delay_s - delay_s) <= 0.002, fit
+    assert fit.r2 > 0.9
+    assert all(abs(g - 1.0) < 0.1 for g in fit.gain)
+
+
+def test_a_slower_rate_loop_reads_as_a_longer_delay_of_the_controllers_model():
+    # the lag is fixed to the controller's model: a 0.065 s loop after 0.036 s (PX4 SIH) seen through
+    # a 0.043 s model reads longer than its dead time, by at most the lag difference (the free gain
+    # takes the rest)
+    rng = np.random.default_rng(2)
+    cmd = _command(rng, 600)
+    meas = _rate_loop(cmd, 0.036, 0.065) + rng.normal(0.0, 0.005, 600)
+    fit = fit_dead_time(cmd, meas, DT, TAU, 0.15)
+    assert 0.036 + 0.002 < fit.delay_s < 0.036 + (0.065 - TAU), fit
+
+
+def test_first_order_response_is_the_zoh_discretisation():
+    y = first_order_response(np.ones(50), DT, TAU)
+    assert y[0] == 1.0 and np.allclose(y, 1.0)
+    u = np.r_[0.0, np.ones(49)]
+    y = first_order_response(u, DT, TAU)
+    # y[k] depends on commands up to k - 1: the step of u[1] shows from y[2] on
+    assert y[1] == 0.0 and y[2] == pytest.approx(1.0 - math.exp(-DT / TAU))
+    assert y[-1] == pytest.approx(1.0 - math.exp(-48 * DT / TAU))
+
+
+def test_fit_rejects_bad_input():
+    with pytest.raises(DimensionError, match="same"):
+        fit_dead_time(np.zeros(100), np.zeros(99), DT, TAU, 0.1)
+    with pytest.raises(DimensionError, match="at least"):
+        fit_dead_time(np.zeros(20), np.zeros(20), DT, TAU, 0.1)
+    with pytest.raises(ConfigError, match="tau_s"):
+        fit_dead_time(np.zeros(100), np.zeros(100), DT, 0.0, 0.1)
+    with pytest.raises(ConfigError, match="max_delay_s"):
+        fit_dead_time(np.zeros(100), np.zeros(100), DT, TAU, -1.0)
+
+
+def test_latency_config_names_the_bad_key():
+    with pytest.raises(ConfigError, match="latency.window_s"):
+        LatencyConfig(window_s=0.0)
+    with pytest.raises(ConfigError, match="latency.max_delay_s"):
+        LatencyConfig(min_window_s=0.5, max_delay_s=0.3)
+    with pytest.raises(ConfigError, match="latency.enabled"):
+        LatencyConfig(enabled=1)  # type: ignore[arg-type]
+
+
+def test_tracker_fits_every_update_and_rejects_a_vehicle_at_rest():
+    rng = np.random.default_rng(3)
+    n = 1500
+    cmd = np.column_stack([_command(rng, n), _command(rng, n)])
+    meas = np.column_stack([_rate_loop(cmd[:, i], 0.042, TAU) for i in range(2)])
+    cfg = LatencyConfig()
+    tr = LatencyTracker(cfg, DT, TAU)
+    fits = [f for k in range(n) if (f := tr.push(tuple(cmd[k]), tuple(meas[k]))) is not None]
+    # the first fit once min_window_s of samples is in, then every update_s
+    first = int(round(cfg.min_window_s / DT))
+    every = int(round(cfg.update_s / DT))
+    assert len(fits) == 1 + (n - first) // every
+    assert tr.accepted == len(fits) and tr.estimate_s == pytest.approx(0.042, abs=0.002)
+    assert rate_delay_from_fit(tr.estimate_s, 0.022) == pytest.approx(0.020, abs=0.002)
+    assert rate_delay_from_fit(0.01, 0.022) == 0.0
+    # at rest: no excitation, no accepted fit, the estimate is kept
+    rest = LatencyTracker(cfg, DT, TAU)
+    for _ in range(n):
+        rest.push((0.0, 0.0), (rng.normal(0, 1e-3), rng.normal(0, 1e-3)))
+    assert rest.fits > 0 and rest.accepted == 0 and rest.estimate_s is None
+    # a gap restarts the window
+    tr.reset()
+    assert all(tr.push(tuple(cmd[k]), tuple(meas[k])) is None for k in range(first - 1))
