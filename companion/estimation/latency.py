@@ -74,10 +74,12 @@ class LatencyConfig:
                                                # fits scattered by +-8 ms), an under-damped loop (20-40 ms) 0.85-1.0
     fit_offset_s: float = 0.008                # s, what the fit reads beyond latency + lateral.rate_delay_s on a vehicle of
                                                # known latency (its rate loop is not exactly the first-order model), subtracted;
-                                               # default: lockstep SITL, 30 hover fits at 0-40 ms, +5..+18 ms (tests/companion/
-                                               # test_latency_sitl.py). Measure: fly at a known latency, read /latency in the log
-    deadband_s: float = 0.006                  # s, the configured latency is kept while the estimate is within this of it
-                                               # (the spread of accepted hover fits at one latency on the SITL: +-5 ms)
+                                               # default: 30 lockstep SITL landings (0-40 ms, seeds 0-2, mismatch none/paper),
+                                               # fits over the first 1-1.5 s of the settle hover read +5..+18 ms (+3..+10 at
+                                               # 0-10 ms). Measure: fly at a known latency, read fit_delay_s of /latency in the log
+    deadband_s: float = 0.008                  # s, the configured latency is kept while the estimate is within this of it:
+                                               # accepted hover fits at the configured 10 ms on the SITL read 10-17 ms in
+                                               # 19 of 20 landings (seeds 0-9, mismatch none/paper), one 23 ms
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
