@@ -218,7 +218,8 @@ class FlightCore:
         ok = tr.accepts(fit)
         if ok:
             self.latency_estimate_s = rate_delay_from_fit(fit.delay_s - self.cfg.latency.fit_offset_s, self.rate_delay_s)
-            if self.phase is Phase.HOLD and self.controller.current_plan is None:
+            if (self.phase is Phase.HOLD and self.controller.current_plan is None
+                    and self.plan_request is None):   # not between a plan's snapshot and its install
                 self._apply_latency()
         return latency_diag(fit, ok, self.rate_delay_s, self.latency_estimate_s,
                             getattr(self.controller, "latency_s", self.cfg.controller.latency_s))
