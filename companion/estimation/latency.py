@@ -41,6 +41,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.signal import lfilter
 
 from companion.errors import ConfigError
 
@@ -139,11 +140,9 @@ def first_order_response(cmd: np.ndarray, dt_s: float, tau_s: float) -> np.ndarr
         raise ConfigError(f"tau_s: expected finite > 0, got {tau_s!r}")
     u = np.asarray(cmd, dtype=float)
     a = math.exp(-dt_s / tau_s)
-    y = np.empty_like(u)
-    y[0] = u[0]
-    b = 1.0 - a
-    for k in range(u.shape[0] - 1):
-        y[k + 1] = a * y[k] + b * u[k]
+    # y[k] = a y[k-1] + (1 - a) u[k-1]: the filter (1 - a) z^-1 / (1 - a z^-1), its state (= y[0],
+    # the numerator having no direct term) at rest at u[0]
+    y, _ = lfilter([0.0, 1.0 - a], [1.0, -a], u, axis=0, zi=np.asarray(u[:1], dtype=float))
     return y
 
 
@@ -205,20 +204,20 @@ def fit_dead_time(cmd: np.ndarray, meas: np.ndarray, dt_s: float, tau_s: float, 
     yc = ym - ym.mean(axis=0)
     sst = float(np.sum(yc * yc))
     m = ym.shape[0]
+    # the model response at every whole-tick shift s = 0 .. i_max (columns), centred; a delay of
+    # (i + f) ticks is (1 - f) column i + f column i + 1, so its least-squares gain and residual
+    # follow from the Gram matrix of the columns (one product instead of a pass per candidate)
+    cols = i_max + 1
+    gram, cross = _shift_gram(y0, yc, start, cols)
     delays = np.arange(0.0, max_delay_s + 0.5 * step_s, step_s)
-    sse = np.empty(delays.size)
-    gains = np.empty((delays.size, u.shape[1]))
-    for j, d in enumerate(delays):
-        q = d / dt_s
-        i = int(math.floor(q))
-        f = q - i
-        x = (1.0 - f) * y0[start - i:start - i + m] + f * y0[start - i - 1:start - i - 1 + m]
-        xc = x - x.mean(axis=0)
-        sxx = np.sum(xc * xc, axis=0)
-        sxy = np.sum(xc * yc, axis=0)
-        g = np.where(sxx > 0, sxy / np.where(sxx > 0, sxx, 1.0), 0.0)
-        gains[j] = g
-        sse[j] = sst - float(np.sum(g * sxy))
+    q = delays / dt_s
+    ii = np.minimum(np.floor(q).astype(int), cols - 2)
+    f = q - ii
+    g0, g1 = 1.0 - f, f
+    sxx = g0 * g0 * gram[:, ii, ii] + 2.0 * g0 * g1 * gram[:, ii, ii + 1] + g1 * g1 * gram[:, ii + 1, ii + 1]
+    sxy = g0 * cross[:, ii] + g1 * cross[:, ii + 1]
+    gains = np.where(sxx > 0, sxy / np.where(sxx > 0, sxx, 1.0), 0.0).T      # (candidates, k)
+    sse = sst - np.sum(gains.T * sxy, axis=0)
     j = int(np.argmin(sse))
     d_best = float(delays[j])
     if 0 < j < delays.size - 1:
@@ -230,6 +229,31 @@ def fit_dead_time(cmd: np.ndarray, meas: np.ndarray, dt_s: float, tau_s: float, 
     exc = float(math.sqrt(np.mean(uc * uc))) if m else 0.0
     r2 = 1.0 - float(sse[j]) / sst if sst > 0 else 0.0
     return DelayFit(d_best, tuple(float(g) for g in gains[j]), r2, exc, m)
+
+
+def _shift_gram(y0: np.ndarray, yc: np.ndarray, start: int, cols: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per axis, the Gram matrix of the centred columns ``x_s = y0[start - s : start - s + m]``,
+    ``s = 0 .. cols - 1`` (``m = len(yc)``), and their products with ``yc`` (centred): (k, cols, cols)
+    and (k, cols). From running sums of lagged products, without BLAS (whose threads cost
+    milliseconds on a busy 2-core computer, in the control loop)."""
+    n, k = y0.shape
+    m = yc.shape[0]
+    s = np.arange(cols)
+    s1 = np.concatenate([np.zeros((1, k)), np.cumsum(y0, axis=0)])
+    mean = (s1[start - s + m] - s1[start - s]) / m                     # (cols, k)
+    gram = np.empty((k, cols, cols))
+    for d in range(cols):
+        sp = np.concatenate([np.zeros((1, k)), np.cumsum(y0[d:] * y0[:n - d], axis=0)])
+        ss = s[:cols - d]
+        lo = start - ss - d
+        g = sp[lo + m] - sp[lo] - m * mean[ss] * mean[ss + d]          # (cols - d, k)
+        gram[:, ss, ss + d] = g.T
+        gram[:, ss + d, ss] = g.T
+    cross = np.empty((k, cols))
+    for a in range(k):
+        c = np.correlate(y0[:, a], yc[:, a], "valid")                  # c[l] = sum_j y0[l + j] yc[j]
+        cross[a] = c[start - s]
+    return gram, cross
 
 
 def _smooth(x: np.ndarray) -> np.ndarray:
@@ -253,7 +277,8 @@ class LatencyTracker:
 
     ``push`` every tick (cheap); once ``min_window_s`` of samples is in and from then every
     ``update_s`` it refits over the last ``window_s`` (or all there is)
-    (:func:`fit_dead_time`, about 1 ms for a 2 s window of 2 axes at 250 Hz). ``estimate_s`` is the
+    (:func:`fit_dead_time`: 2.0 ms for a 2 s window of 2 axes at 250 Hz on the 2-core test machine
+    under load, inside the tick that makes it). ``estimate_s`` is the
     latest accepted fit's delay (None before one), ``last_fit`` the latest fit, accepted or not.
     """
 

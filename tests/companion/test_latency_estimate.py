@@ -116,3 +116,35 @@ def test_tracker_fits_every_update_and_rejects_a_vehicle_at_rest():
     # a gap restarts the window
     tr.reset()
     assert all(tr.push(tuple(cmd[k]), tuple(meas[k])) is None for k in range(first - 1))
+
+
+def test_fit_is_the_least_squares_optimum_of_the_grid():
+    # brute force: per candidate delay, shift the (equally filtered) model response by linear
+    # interpolation and regress; the fit's delay (before the parabola) has the least residual
+    from companion.estimation.latency import _smooth  # noqa: PLC0415
+    rng = np.random.default_rng(4)
+    cmd = np.column_stack([_command(rng, 400), _command(rng, 400)])
+    meas = np.column_stack([_rate_loop(cmd[:, i], 0.027, 0.05) for i in range(2)]) + rng.normal(0, 0.02, (400, 2))
+    step, max_d, band = 0.001, 0.08, 0.015
+    fit = fit_dead_time(cmd, meas, DT, TAU, max_d, step, band)
+
+    def lp(x):
+        return first_order_response(first_order_response(x, DT, band), DT, band)
+
+    y0 = lp(_smooth(first_order_response(cmd, DT, TAU)))
+    y = lp(_smooth(meas))
+    start = int(max_d / DT) + 3
+    yc = y[start:] - y[start:].mean(axis=0)
+    m = len(yc)
+
+    def sse(d):
+        i, f = int(d // DT), d / DT - int(d // DT)
+        x = (1 - f) * y0[start - i:start - i + m] + f * y0[start - i - 1:start - i - 1 + m]
+        xc = x - x.mean(axis=0)
+        g = np.sum(xc * yc, axis=0) / np.sum(xc * xc, axis=0)
+        return float(np.sum((yc - g * xc) ** 2))
+
+    grid = np.arange(0.0, max_d + 0.5 * step, step)
+    best = grid[int(np.argmin([sse(d) for d in grid]))]
+    assert abs(fit.delay_s - best) <= step
+    assert fit.r2 == pytest.approx(1.0 - sse(fit.delay_s) / float(np.sum(yc * yc)), abs=1e-3)
