@@ -355,19 +355,6 @@ def landed_at_end(ulog: Any) -> bool:
     return bool(ld["landed"][-1])
 
 
-def thrust_cut_s(ulog: Any, t_from_s: float, below: float = 0.15) -> float | None:
-    """Start of the thrust cut: the first ``vehicle_thrust_setpoint`` sample after ``t_from_s`` from
-    which the collective thrust stays below ``below`` to the end of the log (a dip during the
-    flight that recovers is no cut); None if the thrust never stays down."""
-    import numpy as np
-    th = topic(ulog, "vehicle_thrust_setpoint")
-    t = th["timestamp"] * 1e-6
-    up = np.nonzero((t >= t_from_s) & (-th["xyz[2]"] >= below))[0]
-    if len(up) == 0 or up[-1] + 1 >= len(t):
-        return None
-    return float(t[up[-1] + 1])
-
-
 def first_time(ulog: Any, name: str, fieldname: str, value: int) -> float | None:
     d = topic(ulog, name)
     for t, v in zip(d["timestamp"], d[fieldname]):

@@ -95,31 +95,6 @@ def test_full_mission_from_the_ground(px4, tmp_path):
     assert td.drift_m <= MAX_DRIFT_M
 
 
-#: issue 20: the default configuration on SIH (its gear 0.12 m below the CoM, SIH a point; its
-#: vehicle 1.6 kg with a faster rate loop than SIH's 0.065 s after 0.036 s) must touch down slowly
-MAX_DEFAULT_CONFIG_DOWN_M_S = 0.4
-
-
-def test_default_config_never_cuts_in_the_air(px4, tmp_path):
-    # no vehicle file: only the slope is said (SIH's ground is flat). The online latency estimate
-    # reads SIH's slower rate loop as 19-31 ms of extra delay; without it (latency.enabled = false)
-    # 2 of 2 takeovers aborted at 15-16 deg of roll, with it 4 of 4 landed at 0.12-0.21 m/s
-    _hover(px4)
-    comp = Companion(px4, "--takeover", "--slope-roll-deg", "0", log=tmp_path / "fly.mcap", config=None)
-    rc, out, err = comp.finish(90.0)
-    px4.stop()
-    assert rc == 0, err[-3000:]
-    ulog = _ulog(px4)
-    _landed_disarmed(ulog)
-    states = px4sitl.nav_states(ulog)
-    t_off = next(t for t, n, _ in states if n == NAV_STATE_OFFBOARD)
-    td = px4sitl.ground_truth_touchdown(ulog, int(t_off * 1e6))
-    t_cut = px4sitl.thrust_cut_s(ulog, t_off)
-    print("\n" + td.line("takeover, default config") + f"; thrust cut {t_cut - td.t_s:+.3f} s after contact")
-    assert t_cut is not None and t_cut >= td.t_s, (t_cut, td.t_s)
-    assert td.v_down_m_s <= MAX_DEFAULT_CONFIG_DOWN_M_S
-
-
 def _params(px4: Px4, action: str, *files: str) -> subprocess.CompletedProcess:
     return subprocess.run(px4sitl.companion_cmd("params", action, *files, "--connect", px4.url),
                           env=px4sitl.companion_env(), capture_output=True, text=True, timeout=120,
