@@ -24,6 +24,12 @@ Design
 * Timeouts are MAVSDK's own (wall clock, 2 s for commands); an outer wait on the injected clock
   of ``timeout_s * (retries + 1)`` guards against a callback that never comes. This backend runs
   in real time only (no lockstep).
+* Serial: MAVSDK 4.1 opens the tty non-blocking with ``VMIN = 0, VTIME = 0``; a Linux tty then
+  answers ``read()`` with 0 bytes (not EAGAIN) when nothing is there (termios(3), "polling
+  read"), so MAVSDK's receive thread never waits on its epoll and spins: measured one whole core
+  (43 % user + 55 % sys, 356 messages/s at 460800 baud; 4 % over UDP). :func:`fix_serial_polling`
+  sets ``VMIN = 1`` on the device after MAVSDK opened it (termios settings belong to the tty, not
+  to the fd): reads without data then give EAGAIN, MAVSDK waits, 4 % of a core.
 * Message listeners get ``("in", name, fields, b"", t_ns)`` for every received message, and
   ``("out", ...)`` for the setpoints and commands this class asks MAVSDK to send (MAVSDK's own
   traffic, e.g. its 20 Hz setpoint repeats, is not visible).
@@ -52,7 +58,7 @@ from companion.link.transport import parse_url
 from companion.types import RateThrustSetpoint
 from mavcommon.px4 import PX4_AUTO_LAND, PX4_AUTO_LOITER, PX4_AUTO_TAKEOFF, PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD
 
-__all__ = ["FLIGHT_MODE_TO_PX4", "INBOX_MAX", "MavsdkLink"]
+__all__ = ["FLIGHT_MODE_TO_PX4", "INBOX_MAX", "MavsdkLink", "fix_serial_polling"]
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +93,37 @@ _EXECUTOR_SET: "weakref.WeakSet[asyncio.AbstractEventLoop]" = weakref.WeakSet()
 def _set_if_pending(fut: asyncio.Future, value: Any) -> None:
     if not fut.done():
         fut.set_result(value)
+
+
+def fix_serial_polling(path: str) -> bool:
+    """Make a tty's reads wait for one byte (``VMIN = 1``) if they are set to poll (``VMIN = VTIME
+    = 0``, as MAVSDK 4.1 sets them: module docstring). True if it changed the setting.
+
+    Raises
+    ------
+    LinkError
+        ``path`` cannot be opened or is not a terminal.
+    """
+    import os
+    import termios
+
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    except OSError as exc:
+        raise LinkError(f"serial {path}: cannot open it to set VMIN: {exc}") from exc
+    try:
+        attrs = termios.tcgetattr(fd)
+        cc = attrs[6]
+        # ints in raw mode; one-byte strings while ICANON is set (then MIN/TIME do not apply)
+        if not isinstance(cc[termios.VMIN], int) or cc[termios.VMIN] != 0 or cc[termios.VTIME] != 0:
+            return False
+        cc[termios.VMIN] = 1
+        termios.tcsetattr(fd, termios.TCSANOW, attrs)
+        return True
+    except termios.error as exc:
+        raise LinkError(f"serial {path}: not a terminal: {exc}") from exc
+    finally:
+        os.close(fd)
 
 
 def _install_mavsdk_log() -> None:
@@ -205,6 +242,9 @@ class MavsdkLink(MavsdkParams):
             await loop.run_in_executor(None, self._sdk.add_any_connection_with_handle, self.url)
         except ConnectionError as exc:
             raise LinkError(f"{self.url}: MAVSDK cannot open the connection: {exc}") from exc
+        ep = parse_url(self.url)
+        if ep.scheme == "serial" and fix_serial_polling(ep.path):
+            log.info("MAVSDK serial %s: VMIN 0 -> 1 (MAVSDK's polling reads would spin a core)", ep.path)
         fut = loop.create_future()
         handle = self._sdk.first_autopilot_async(timeout_s, lambda s: self._threadsafe(fut, s))
         try:

@@ -64,15 +64,24 @@ def _land(tmp, backend: str, baud: int | None) -> dict:
 
 
 @pytest.fixture(scope="module")
-def udp_landing(tmp_path_factory):
-    return _land(tmp_path_factory.mktemp("udp"), "pymavlink", None)
+def udp_landings(tmp_path_factory):
+    """The same landing over UDP, one per backend (flown on first use): the reference each serial
+    landing is compared with (same backend, so the comparison is the link's, not the backend's)."""
+    cache: dict[str, dict] = {}
+
+    def get(backend: str) -> dict:
+        if backend not in cache:
+            cache[backend] = _land(tmp_path_factory.mktemp(f"udp-{backend}"), backend, None)
+        return cache[backend]
+    return get
 
 
 @pytest.mark.realtime
 @pytest.mark.slow
 @pytest.mark.parametrize("baud,backend", [(921600, "pymavlink"), (460800, "pymavlink"),
-                                          (921600, "mavsdk")])
-def test_takeover_lands_over_serial_like_over_udp(tmp_path, udp_landing, baud, backend):
+                                          (921600, "mavsdk"), (460800, "mavsdk")])
+def test_takeover_lands_over_serial_like_over_udp(tmp_path, udp_landings, baud, backend):
+    udp_landing = udp_landings(backend)
     ser = _land(tmp_path, backend, baud)
     t_ser, t_udp = ser["truth"], udp_landing["truth"]
     for t in (t_ser, t_udp):

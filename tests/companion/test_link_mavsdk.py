@@ -234,3 +234,82 @@ def test_mavsdk_link_sitl_udp_realtime() -> None:
             with pytest.raises(LinkTimeout):
                 await link.arm()
     run(body, 60)
+
+
+def test_fix_serial_polling_sets_vmin_on_a_polling_tty() -> None:
+    import os
+    import termios
+    from companion.link.mavsdk_link import fix_serial_polling
+    import tty
+    master, slave = os.openpty()
+    try:
+        tty.setraw(slave)
+        attrs = termios.tcgetattr(slave)
+        attrs[6][termios.VMIN], attrs[6][termios.VTIME] = 0, 0       # as MAVSDK 4.1 sets it
+        termios.tcsetattr(slave, termios.TCSANOW, attrs)
+        path = os.ttyname(slave)
+        assert fix_serial_polling(path) is True
+        assert termios.tcgetattr(slave)[6][termios.VMIN] == 1        # the tty's setting, any fd
+        assert fix_serial_polling(path) is False                     # already waits: unchanged
+    finally:
+        os.close(master)
+        os.close(slave)
+    with pytest.raises(LinkError, match="not a terminal"):
+        fix_serial_polling("/dev/null")
+
+
+def test_mavsdk_link_over_a_serial_pty_does_not_spin_a_core() -> None:
+    """MAVSDK 4.1 over a tty (a pty served by the fake autopilot at ~450 frames/s): without
+    ``fix_serial_polling`` its receive thread took a whole core (98 % measured, 4 % with it)."""
+    import os
+    import threading
+    from fake_autopilot import FakeAutopilot
+    master, slave = os.openpty()
+    os.set_blocking(master, False)
+    fake = FakeAutopilot()
+    fake.intervals_us = {30: 4000.0, 105: 20000.0, 32: 20000.0, 132: 50000.0}
+    fake._next_due = {m: 0 for m in fake.intervals_us}     # streaming from the start
+    stop = threading.Event()
+
+    def serve() -> None:
+        t0 = time.monotonic_ns()
+        while not stop.is_set():
+            fake.advance(time.monotonic_ns() - t0)
+            for frame in fake.take_output():
+                try:
+                    os.write(master, frame)
+                except BlockingIOError:
+                    pass
+            try:
+                fake.receive(os.read(master, 4096))
+            except BlockingIOError:
+                pass
+            time.sleep(0.002)
+
+    server = threading.Thread(target=serve, daemon=True)
+    server.start()
+
+    async def body() -> float:
+        link = MavsdkLink(f"serial://{os.ttyname(slave)}:921600", stream_rates={})
+        n = 0
+        try:
+            await link.start(timeout_s=5.0)
+            await asyncio.sleep(0.5)
+            r0, w0 = os.times(), time.monotonic()
+            await asyncio.sleep(2.0)
+            r1, w1 = os.times(), time.monotonic()
+            n = link.counters["rx_frames"]
+        finally:
+            await link.close()
+        assert n > 500
+        return ((r1.user - r0.user) + (r1.system - r0.system)) / (w1 - w0)
+
+    try:
+        cpu = run(body)
+    finally:
+        stop.set()
+        server.join(2.0)
+        os.close(master)
+        os.close(slave)
+    print(f"\nMAVSDK over a pty: {cpu:.0%} of a core")
+    assert cpu < 0.4, f"{cpu:.0%} of a core"       # the spin alone was ~100 %
