@@ -19,10 +19,17 @@ This module runs the periodic part (:meth:`Commander.update`, 100 Hz) and the fa
 * **Auto-disarm** (the ``_auto_disarm_landed`` hysteresis of Commander.cpp): ``COM_DISARM_PRFLT``
   s after arming if no takeoff was detected since arming, ``COM_DISARM_LAND`` s after landing
   otherwise (<= 0 disables).
-* **Offboard loss**: in OFFBOARD without a fresh signal the ``COM_OBL_RC_ACT`` action runs
+* **Offboard loss**: armed in OFFBOARD without a fresh signal the ``COM_OBL_RC_ACT`` action runs
   (src/modules/commander/failsafe/failsafe.cpp, ``fromOffboardLossActParam``) and the *intended*
   mode is rewritten to the fallback, so the vehicle does not return to OFFBOARD by itself when the
-  stream resumes.
+  stream resumes. **Disarmed, no failsafe runs**: ``FailsafeBase::getSelectedAction`` in
+  src/modules/commander/failsafe/framework.cpp returns ``Action::None`` when ``!state.armed``. So
+  after an OFFBOARD landing (auto-disarm, then the companion stops streaming) the vehicle stays in
+  OFFBOARD, disarmed, as PX4 main SIH does (measured: still OFFBOARD 2 s after the stream stopped).
+* **Boot**: on the ground the vehicle starts disarmed in Hold (AUTO_LOITER): ``Commander()`` sets
+  ``nav_state = _user_mode_intention.get()`` (src/modules/commander/Commander.cpp), whose initial
+  value is AUTO_LOITER (src/modules/commander/UserModeIntention.hpp); measured on PX4 main SIH: the
+  first HEARTBEAT on the GCS link has custom mode 4/3 (AUTO.LOITER), disarmed.
 * **Manual control**: this SITL has no RC. Unless ``COM_RC_IN_MODE = 4`` (stick input disabled) it
   behaves as if a joystick with centred sticks were connected (POSCTL holds position, ALTCTL holds
   altitude, STABILIZED/MANUAL hold level attitude at MPC_THR_HOVER, ACRO holds zero rates). With
@@ -266,7 +273,7 @@ class Commander(OffboardInput, CommandHandlers, FlightTasks):
         self.t_s = t
         self.est = est
         # --- offboard loss failsafe
-        if self.mode is Mode.OFFBOARD and not self.offboard_signal_fresh(t):
+        if self.armed and self.mode is Mode.OFFBOARD and not self.offboard_signal_fresh(t):
             if not self._of_lost_latched:
                 self._offboard_lost()
         # --- manual control unavailable in a manual mode (COM_RC_IN_MODE changed to 4)

@@ -5,6 +5,15 @@ Follows ``Commander::handle_command`` and the arming checks of src/modules/comma
 in OFFBOARD without a fresh offboard signal and in manual modes without manual control;
 ``param2 = 21196`` forces. Disarming in the air is denied unless forced. Home is (re)set on arming
 while landed.
+
+Arming in OFFBOARD: ``Commander::arm()`` asks ``HealthAndArmingChecks::canArm(nav_state)``, and the
+offboard signal is a *mode requirement* of OFFBOARD (HealthAndArmingChecks/checks/offboardCheck.cpp
+sets ``offboard_control_signal_lost``: "This is a mode requirement, no need to report"), so the only
+text PX4 sends is the generic one, measured on PX4 main SIH: "Arming denied: Resolve system health
+failures first" (TEMPORARILY_REJECTED). With a fresh setpoint stream PX4 arms in OFFBOARD
+(measured: ACCEPTED). After an OFFBOARD landing the companion's stream stops and the vehicle stays
+in OFFBOARD, disarmed (see :mod:`sitl.commander`), so arming is refused until a mode that can arm
+is selected or the stream resumes.
 """
 
 from __future__ import annotations
@@ -14,7 +23,10 @@ import math
 from sitl.commander_cascade import TakeoffState
 from sitl.px4_modes import MANUAL_MODES, PREVENT_ARMING, MODE_BY_CUSTOM, MavResult, Mode
 
-__all__ = ["CommandHandlers"]
+__all__ = ["CommandHandlers", "ARMING_DENIED_HEALTH"]
+
+#: PX4's STATUSTEXT when a mode requirement fails at arming (Commander.cpp / HealthAndArmingChecks)
+ARMING_DENIED_HEALTH = "Arming denied: Resolve system health failures first"
 
 _NAN = math.nan
 
@@ -26,7 +38,7 @@ class CommandHandlers:
         if self.mode in PREVENT_ARMING:
             return f"Arming denied: not available in {self.mode.name}"
         if self.mode is Mode.OFFBOARD and not self.offboard_signal_fresh():
-            return "Arming denied: no offboard signal"
+            return ARMING_DENIED_HEALTH
         if self.mode in MANUAL_MODES and not self.manual_control_available:
             return "Arming denied: manual control lost"
         return None

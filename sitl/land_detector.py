@@ -1,11 +1,19 @@
 """PX4's multicopter land detector and the boolean hysteresis it is built from.
 
 Follows src/modules/land_detector/MulticopterLandDetector.cpp and src/lib/hysteresis/hysteresis.cpp
-of PX4-Autopilot. Three stages, each with a LNDMC_TRIG_TIME / 3 hysteresis: ground contact (low
-thrust, |vz|, |vxy|, near ground if the rangefinder is valid, commanded descent when climb-rate
-control is on) -> maybe landed (minimal thrust: MPC_MANTHR_MIN + 0.01 in rate/attitude modes,
-MPC_THR_MIN + 10 % of the hover range otherwise; roll/pitch rate below LNDMC_ROT_MAX; no free fall)
--> landed. The thresholds are re-read when a parameter changes.
+of PX4-Autopilot. Three stages, each with a 1/3 s hysteresis: ground contact (low thrust, |vz|,
+|vxy|, near ground if the rangefinder is valid, commanded descent when climb-rate control is on)
+-> maybe landed (minimal thrust: MPC_MANTHR_MIN + 0.01 in rate/attitude modes, MPC_THR_MIN + 10 %
+of the hover range otherwise; roll/pitch rate below LNDMC_ROT_MAX; no free fall) -> landed. The
+thresholds are re-read when a parameter changes.
+
+Parameters as on current PX4 main (src/modules/land_detector/land_detector_params_mc.yaml; the
+SIH build's ``param show LNDMC*`` lists exactly LNDMC_ALT_GND 2.0, LNDMC_ROT_MAX 20,
+LNDMC_XY_VEL_MAX 1.5, LNDMC_Z_VEL_MAX 0.25): ``LNDMC_TRIG_TIME`` was removed by PX4 PR #25251
+("Land detector: Remove LNDMC_TRIG_TIME parameter", a refactor otherwise), so the stages keep its
+1 s default as a constant; free fall is a specific force below 2 m/s^2 for 300 ms
+(``_get_freefall_state``, ``FREEFALL_TRIGGER_TIME_US``), no parameter. ``_update_params`` lowers
+LNDMC_Z_VEL_MAX to MPC_LAND_SPEED when it is above it; so does this class.
 """
 
 from __future__ import annotations
@@ -17,6 +25,9 @@ from sitl.estimate import VehicleEstimate
 __all__ = ["Hysteresis", "LandDetector"]
 
 _LAND_PHASE_TIME_S = 2.0  # PX4 LAND_DETECTOR_LAND_PHASE_TIME_US
+_TRIGGER_TIME_S = 1.0     # the three stages together (LNDMC_TRIG_TIME's default before PR #25251)
+_FREEFALL_ACC_M_S2 = 2.0  # _get_freefall_state(): |specific force| below this
+_FREEFALL_TRIGGER_S = 0.3  # FREEFALL_TRIGGER_TIME_US
 _DIST_FROM_GROUND_THRESHOLD_M = 1.0
 
 
@@ -66,13 +77,13 @@ class LandDetector:
 
     def _load_params(self) -> None:
         p = self._params
-        self._third = float(p["LNDMC_TRIG_TIME"]) / 3.0
-        self._ffall_ttri = float(p["LNDMC_FFALL_TTRI"])
+        self._third = _TRIGGER_TIME_S / 3.0
+        self._ffall_ttri = _FREEFALL_TRIGGER_S
         self._hover = float(p["MPC_THR_HOVER"])
         self._thr_min = float(p["MPC_THR_MIN"])
-        self._ffall_thr = float(p["LNDMC_FFALL_THR"])
+        self._ffall_thr = _FREEFALL_ACC_M_S2
         self._land_speed_thr = 0.9 * max(float(p["MPC_LAND_SPEED"]), 0.1)
-        self._z_vel_max = float(p["LNDMC_Z_VEL_MAX"])
+        self._z_vel_max = min(float(p["LNDMC_Z_VEL_MAX"]), float(p["MPC_LAND_SPEED"]))
         self._xy_vel_max = float(p["LNDMC_XY_VEL_MAX"])
         self._manthr_min = float(p["MPC_MANTHR_MIN"])
         self._rot_max = math.radians(float(p["LNDMC_ROT_MAX"]))
@@ -89,7 +100,7 @@ class LandDetector:
         hover = self._hover
         thr_min = self._thr_min
         vel = est.vel
-        # free fall: specific force below LNDMC_FFALL_THR
+        # free fall: specific force below 2 m/s^2
         a = est.acc
         ffall_thr = self._ffall_thr
         ff = ffall_thr >= 0.1 and math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]) < ffall_thr

@@ -4,6 +4,15 @@ Like one PX4 ``mavlink`` instance (src/modules/mavlink/mavlink_main.cpp in PX4-A
 parser, sequence counter, signing link id and stream rates (MAV_CMD_SET_MESSAGE_INTERVAL). Received
 bytes wait out the simulated link latency; a datagram's partial frame at its end is discarded
 instead of being joined to the next datagram.
+
+Streams are scheduled as ``MavlinkStream::update()`` (src/modules/mavlink/mavlink_stream.cpp) does:
+a stream is due once ``dt > interval - 3/10 of the main-loop delay`` (1.5 ms on PX4 SITL's links:
+450 us early); it sends only a topic sample newer than the one it sent last
+(:data:`sitl.mavlink_telemetry.SOURCE_PERIOD_US`), else it waits for the next one; after a send
+``_last_sent`` advances by one interval if ``dt < 1.5 interval`` (so the average rate holds), else
+jumps to now. A stream asked for faster than its topic publishes gets the topic's rate, and the
+samples of a stream slower than its topic come on the topic's grid (LOCAL_POSITION_NED at 30 Hz
+from a 125 Hz topic: 32/40 ms apart, median 32 ms, as measured on PX4 main SIH).
 """
 
 from __future__ import annotations
@@ -17,7 +26,8 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl.mavlink_telemetry import COMPID, MAX_STREAM_RATE_HZ, NORMAL_RATES_HZ, ONBOARD_RATES_HZ, SYSID
+from sitl.mavlink_telemetry import (COMPID, MAX_STREAM_RATE_HZ, NORMAL_RATES_HZ, ONBOARD_RATES_HZ,
+                                    SOURCE_PERIOD_US, SYSID)
 from sitl.mavwire import FrameDecoder, FrameEncoder, split_frames
 
 if TYPE_CHECKING:
@@ -33,15 +43,20 @@ _DECODER = FrameDecoder(mavlink)  # fast path for chunks of whole, valid frames 
 
 _MSG_ID = attrgetter("msg_id")
 _HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
+#: MavlinkStream::update() sends this early: 3/10 of the main-loop delay (1500 us, MAVLINK_MIN_INTERVAL)
+_EARLY_US = 450
 
 
 class _Stream:
-    __slots__ = ("msg_id", "interval_us", "due_us")
+    __slots__ = ("msg_id", "interval_us", "due_us", "source_us", "last_sent_us", "last_sample")
 
     def __init__(self, msg_id: int, interval_us: int, due_us: int) -> None:
         self.msg_id = msg_id
         self.interval_us = interval_us
         self.due_us = due_us
+        self.source_us = SOURCE_PERIOD_US.get(msg_id, 0)   # 0: no topic gating
+        self.last_sent_us = -1                             # never sent
+        self.last_sample = -1                              # index of the topic sample sent last
 
 
 class _RxChunk(NamedTuple):
@@ -251,6 +266,14 @@ class Port:
         builders, arg_builders = ep._builders, ep._arg_builders
         for st in due:
             mid = st.msg_id
+            period = st.source_us
+            if period:
+                k = now_us // period
+                if k == st.last_sample:    # nothing new since the last send: the next sample
+                    st.due_us = (k + 1) * period
+                    heappush(sched, (st.due_us, mid, st))
+                    continue
+                st.last_sample = k
             if self._receiver is not None:
                 ab = arg_builders.get(mid)
                 if ab is not None:
@@ -264,9 +287,9 @@ class Port:
             iv = st.interval_us
             if self.rate_mult < 1.0 and mid != _HEARTBEAT:  # PX4 never slows its const-rate stream
                 iv = int(iv / self.rate_mult)
-            st.due_us += iv
-            if st.due_us <= now_us:
-                st.due_us = now_us + iv
+            last = st.last_sent_us
+            st.last_sent_us = last + iv if last >= 0 and now_us - last < 1.5 * iv else now_us
+            st.due_us = max(st.last_sent_us + iv - (_EARLY_US if iv > _EARLY_US else 0), now_us + 1)
             heappush(sched, (st.due_us, mid, st))
         if self._schedule is not sched:  # streams reconfigured from inside a receiver
             self._rebuild_schedule()

@@ -20,7 +20,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from sitl.flight_control import q_conj, q_mul
 
 __all__ = ["SYSID", "COMPID", "ORIGIN_LAT_DEG", "ORIGIN_LON_DEG", "ORIGIN_ALT_M", "EARTH_RADIUS_M",
-           "MAX_STREAM_RATE_HZ", "ONBOARD_RATES_HZ", "NORMAL_RATES_HZ", "ned_to_geodetic",
+           "MAX_STREAM_RATE_HZ", "ONBOARD_RATES_HZ", "NORMAL_RATES_HZ", "SOURCE_PERIOD_US", "ned_to_geodetic",
            "geodetic_to_ned", "message_builder", "TelemetryBuilders"]
 
 SYSID = 1
@@ -45,6 +45,20 @@ _DEFAULT_RATES_HZ: dict[int, tuple[float, float]] = {
     M.MAVLINK_MSG_ID_ALTITUDE: (10.0, 1.0), M.MAVLINK_MSG_ID_BATTERY_STATUS: (0.5, 0.5),
     M.MAVLINK_MSG_ID_HOME_POSITION: (0.5, 0.5), M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: (5.0, 1.0),
     M.MAVLINK_MSG_ID_ODOMETRY: (30.0, 0.0),
+}
+#: msg id -> period (us) of the uORB topic the stream sends, as PX4 main SIH publishes it: a PX4
+#: stream sends only a sample newer than its last one (``send()`` of ATTITUDE.hpp & co. returns false
+#: when ``_att_sub.update()`` has nothing), so the topic rate caps what SET_MESSAGE_INTERVAL gets.
+#: Measured on PX4 main SIH (companion link, 10 s windows, ``time_boot_ms`` steps): vehicle_attitude
+#: and the IMU at 250 Hz (4 ms stamps), vehicle_local_position / global position at 125 Hz (asked
+#: 250 Hz, LOCAL_POSITION_NED came at 124.5 Hz with 8 ms stamps), distance_sensor at 50 Hz (asked
+#: 100, got 49.8). Not modelled: PX4 SITL's mavlink thread sometimes runs before EKF2 published a
+#: tick's attitude, so ATTITUDE asked at 250 Hz arrived at 200-225 Hz there (HIGHRES_IMU at 246).
+SOURCE_PERIOD_US: dict[int, int] = {
+    M.MAVLINK_MSG_ID_ATTITUDE: 4000, M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 4000,
+    M.MAVLINK_MSG_ID_HIGHRES_IMU: 4000, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 8000,
+    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 8000, M.MAVLINK_MSG_ID_ODOMETRY: 8000,
+    M.MAVLINK_MSG_ID_DISTANCE_SENSOR: 20000,
 }
 ONBOARD_RATES_HZ: dict[int, float] = {mid: hz for mid, (hz, _normal) in _DEFAULT_RATES_HZ.items()}
 NORMAL_RATES_HZ: dict[int, float] = {mid: hz for mid, (_onboard, hz) in _DEFAULT_RATES_HZ.items()}

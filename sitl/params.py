@@ -198,15 +198,15 @@ PARAM_DEFS: tuple[ParamDef, ...] = (
     _i("IMU_GYRO_RATEMAX", 400, "Hz", "rate-loop rate; the loop period is the physics step "
        "multiple nearest to 1/IMU_GYRO_RATEMAX (400 Hz -> 2 ms at a 1 ms step)", 100, 2000),
     # --- land detector ------------------------------------------------------------------------
-    _r("LNDMC_TRIG_TIME", 1.0, "s", "land detector trigger time (3 stages of a third each)", 0.1,
-       10),
-    _r("LNDMC_Z_VEL_MAX", 0.5, "m/s", "max vertical speed when landed", 0.1, 10),
+    # (the parameters current PX4 main has: land_detector_params_mc.yaml and the SIH build's
+    # `param show LNDMC*`. LNDMC_TRIG_TIME was removed by PX4 PR #25251 (its 1 s default is now
+    # fixed, sitl.land_detector); LNDMC_ALT_MAX, LNDMC_FFALL_THR/_TTRI no longer exist either)
+    _r("LNDMC_Z_VEL_MAX", 0.25, "m/s", "max vertical speed when landed (PX4 lowers it to "
+       "MPC_LAND_SPEED if above)", 0, 10),
     _r("LNDMC_XY_VEL_MAX", 1.5, "m/s", "max horizontal speed when landed", 0, 10),
     _r("LNDMC_ROT_MAX", 20.0, "deg/s", "max roll/pitch rate when landed", 0.1, 180),
-    _r("LNDMC_ALT_MAX", -1.0, "m", "maximum altitude for multicopters (-1 = none)", -1, 10000,
-       modeled=False),
-    _r("LNDMC_FFALL_THR", 2.0, "m/s^2", "free-fall specific-force threshold", 0.1, 10),
-    _r("LNDMC_FFALL_TTRI", 0.3, "s", "free-fall trigger time", 0.02, 5),
+    _r("LNDMC_ALT_GND", 2.0, "m", "height below which ground effect disturbs the baro (-1: none)",
+       -1, 10000, modeled=False),
     # --- estimator / rangefinder (reported for parameter checks only) --------------------------
     _i("EKF2_HGT_REF", 1, "", "height reference: 0 baro, 1 GPS, 2 range, 3 vision", 0, 3,
        modeled=False),

@@ -93,7 +93,11 @@ def test_params_defaults_types_and_hover_from_vehicle():
     assert ps["COM_OBL_RC_ACT"] == 0 and ps.type_of("COM_OBL_RC_ACT") == INT32
     assert ps["MPC_THR_HOVER"] == pytest.approx(veh.hover_thrust_norm, abs=1e-6)
     assert ps["MC_ROLLRATE_P"] == pytest.approx(0.15) and ps["MC_RR_INT_LIM"] == pytest.approx(0.3)
-    assert ps["MPC_MANTHR_MIN"] == pytest.approx(0.08) and ps["LNDMC_TRIG_TIME"] == 1.0
+    assert ps["MPC_MANTHR_MIN"] == pytest.approx(0.08)
+    # the land detector parameters of current PX4 main (LNDMC_TRIG_TIME removed by PX4 PR #25251)
+    assert {n for n in ps.names() if n.startswith("LNDMC_")} == {
+        "LNDMC_ALT_GND", "LNDMC_ROT_MAX", "LNDMC_XY_VEL_MAX", "LNDMC_Z_VEL_MAX"}
+    assert ps["LNDMC_Z_VEL_MAX"] == pytest.approx(0.25) and ps["LNDMC_ALT_GND"] == pytest.approx(2.0)
     assert ps.names() == sorted(ps.names()) and len(ps) == len(ps.names())
     assert all(ps.type_of(n) in (INT32, REAL32) and len(n) <= 16 for n in ps.names())
 
@@ -329,10 +333,12 @@ def test_streams_default_rates_and_content():
         "ATTITUDE", "ATTITUDE_QUATERNION", "HIGHRES_IMU", "LOCAL_POSITION_NED", "DISTANCE_SENSOR",
         "EXTENDED_SYS_STATE", "GLOBAL_POSITION_INT", "ALTITUDE", "ATTITUDE_TARGET", "SYS_STATUS",
         "HEARTBEAT")}
-    assert counts == {"ATTITUDE": 101, "ATTITUDE_QUATERNION": 51, "HIGHRES_IMU": 51,
-                      "LOCAL_POSITION_NED": 31, "DISTANCE_SENSOR": 11, "EXTENDED_SYS_STATE": 6,
-                      "GLOBAL_POSITION_INT": 51, "ALTITUDE": 11, "ATTITUDE_TARGET": 11,
-                      "SYS_STATUS": 6, "HEARTBEAT": 2}
+    # PX4's Onboard rates, over a closed 1 s window: the rate or one more, by phase (the samples
+    # come on their topic's grid and the first send sets the phase, as MavlinkStream::update())
+    hz = {"ATTITUDE": 100, "ATTITUDE_QUATERNION": 50, "HIGHRES_IMU": 50, "LOCAL_POSITION_NED": 30,
+          "DISTANCE_SENSOR": 10, "EXTENDED_SYS_STATE": 5, "GLOBAL_POSITION_INT": 50, "ALTITUDE": 10,
+          "ATTITUDE_TARGET": 10, "SYS_STATUS": 5, "HEARTBEAT": 1}
+    assert all(hz[n] <= counts[n] <= hz[n] + 1 for n in hz), counts
     hb = peer.last["HEARTBEAT"]
     assert (hb.type, hb.autopilot, hb.base_mode, hb.system_status) == (2, 12, 1, 3)
     assert hb.custom_mode == 0x03040000  # AUTO_LOITER
@@ -347,8 +353,9 @@ def test_streams_default_rates_and_content():
     assert all((b - a) % 256 == 1 for a, b in zip(seqs, seqs[1:]))
     gpi = peer.last["GLOBAL_POSITION_INT"]
     assert abs(gpi.relative_alt) < 20 and abs(gpi.lat - 473977420) < 1000
-    # stamped with the estimate's sample time (the last 2 ms rate tick), emitted at t = 2.000 s
-    assert peer.last["ATTITUDE"].time_boot_ms == 1998
+    # stamped with the estimate's sample time (a 2 ms rate tick), the last one within 10 ms of t = 2 s
+    stamp = peer.last["ATTITUDE"].time_boot_ms
+    assert 1988 <= stamp <= 1998 and stamp % 2 == 0, stamp
 
 
 def test_set_message_interval_and_requests():

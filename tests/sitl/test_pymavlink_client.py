@@ -321,7 +321,7 @@ def test_offboard_landing_needs_low_thrust_then_land_auto_disarm():
     cl.sp = (0.0, 0.0, 0.0, 0.2)
     cl.run(2.0)
     assert cl.last["EXTENDED_SYS_STATE"].landed_state == 2 and sim.commander.armed
-    # cut the thrust: landed after the staged hysteresis (about LNDMC_TRIG_TIME), disarmed
+    # cut the thrust: landed after the staged hysteresis (1 s: three stages of 1/3 s), disarmed
     # COM_DISARM_LAND later
     cl.sp = (0.0, 0.0, 0.0, 0.05)
     t_cut = sim.t_s

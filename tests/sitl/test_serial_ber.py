@@ -33,7 +33,10 @@ def _run(ber: float, seconds: float):
             sim.ports["default"].set_receiver(None)   # nothing new; let the queue run out
             drain_s[0] = 0.1
             link.pump()
-            got += codec.decode(os.read(fd, 65536))
+            try:
+                got += codec.decode(os.read(fd, 65536))
+            except BlockingIOError:   # the line had already delivered everything
+                pass
             assert link.tx.queued == 0
         finally:
             os.close(fd)

@@ -107,17 +107,21 @@ def test_frame_args_falls_back_where_it_cannot_mirror_pack():
 
 # ---------------------------------------------------------------------------------- streams
 class _WalkModel:
-    """The stream scheduler before the heap: every due stream in message-id order each step."""
+    """The stream scheduler without the heap: every stream in message-id order each step, with
+    PX4's ``MavlinkStream::update()`` rule (450 us early, a new topic sample or wait for the next
+    one, ``_last_sent`` advanced by one interval unless it fell 1.5 intervals behind)."""
 
     def __init__(self, port) -> None:
-        self.streams = {mid: [st.interval_us, st.due_us] for mid, st in port._streams.items()}
+        from sitl.mavlink_telemetry import SOURCE_PERIOD_US
+        self.source = SOURCE_PERIOD_US
+        self.streams = {mid: [st.interval_us, st.due_us, -1, -1] for mid, st in port._streams.items()}
         self.next_due = port._next_due_us
 
     def configure(self, mid: int, interval_us: int | None, now_us: int) -> None:
         if interval_us is None:
             self.streams.pop(mid, None)
         else:
-            self.streams[mid] = [interval_us, now_us]
+            self.streams[mid] = [interval_us, now_us, -1, -1]
         self.next_due = now_us
 
     def emit(self, now_us: int) -> list[int]:
@@ -128,10 +132,16 @@ class _WalkModel:
         for mid in sorted(self.streams):
             st = self.streams[mid]
             if now_us >= st[1]:
-                out.append(mid)
-                st[1] += st[0]
-                if st[1] <= now_us:
-                    st[1] = now_us + st[0]
+                period = self.source.get(mid, 0)
+                if period and now_us // period == st[3]:
+                    st[1] = (now_us // period + 1) * period
+                else:
+                    if period:
+                        st[3] = now_us // period
+                    out.append(mid)
+                    iv, last = st[0], st[2]
+                    st[2] = last + iv if last >= 0 and now_us - last < 1.5 * iv else now_us
+                    st[1] = max(st[2] + iv - (450 if iv > 450 else 0), now_us + 1)
             nxt = min(nxt, st[1])
         self.next_due = nxt
         return out
@@ -157,7 +167,8 @@ def test_stream_schedule_matches_the_walk_over_all_streams(sim):
         port._emit(now)
         assert sent == model.emit(now), step
         assert port._next_due_us == model.next_due
-    assert {m: [s.interval_us, s.due_us] for m, s in port._streams.items()} == model.streams
+    assert {m: [s.interval_us, s.due_us] for m, s in port._streams.items()} == {
+        m: st[:2] for m, st in model.streams.items()}
 
 
 # ---------------------------------------------------------------------------------- sensors
