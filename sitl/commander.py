@@ -54,7 +54,8 @@ from sitl.estimate import VehicleEstimate
 from sitl.flight_control import AttitudeControl, PositionControl, q_from_euler
 from sitl.land_detector import Hysteresis, LandDetector
 from sitl.px4_modes import (CLIMB_RATE_MODES, FORCE_MAGIC, MANUAL_MODES, MODE_BY_CUSTOM,
-                            OFFBOARD_LOSS_ACTIONS, POSITION_MODES, LandedState, MavResult, Mode)
+                            OFFBOARD_LOSS_ACTIONS, POSITION_MODES, PREVENT_ARMING, LandedState,
+                            MavResult, Mode)
 
 __all__ = [
     "Mode", "LandedState", "MavResult", "VehicleEstimate", "Hysteresis", "LandDetector",
@@ -121,6 +122,7 @@ class Commander(OffboardInput, CommandHandlers, FlightTasks):
         self.armed = in_air
         self.mode = Mode.AUTO_LOITER
         self.user_intended_mode = Mode.AUTO_LOITER
+        self.mode_after_disarm = Mode.AUTO_LOITER   # UserModeIntention's _nav_state_after_disarming
         self.failsafe = False
         self.failsafe_events: list[FailsafeEvent] = []
         self.terminated = False
@@ -158,6 +160,8 @@ class Commander(OffboardInput, CommandHandlers, FlightTasks):
         self.battery_used_mah = 0.0
         self.battery_current_a = 0.0
         self.messages_rejected = 0
+        #: (t_s, mode name, armed) at the start and at every change: vehicle_status's history
+        self.history: list[tuple[float, str, bool]] = [(self.t_s, self.mode.name, self.armed)]
 
     # ------------------------------------------------------------------ state accessors
     @property
@@ -209,6 +213,9 @@ class Commander(OffboardInput, CommandHandlers, FlightTasks):
         self._statustext(severity, text)
 
     def _changed(self) -> None:
+        h = self.history
+        if not h or h[-1][1:] != (self.mode.name, self.armed):
+            h.append((self.t_s, self.mode.name, self.armed))
         self._on_change()
 
     def _set_mode(self, mode: Mode, intended: bool = True) -> None:
@@ -216,6 +223,10 @@ class Commander(OffboardInput, CommandHandlers, FlightTasks):
         self.mode = mode
         if intended:
             self.user_intended_mode = mode
+            # UserModeIntention::_nav_state_after_disarming: modes that do not prevent arming and
+            # are not a take-off (and Termination, which is never left)
+            if (mode not in PREVENT_ARMING and mode is not Mode.AUTO_TAKEOFF) or mode is Mode.TERMINATION:
+                self.mode_after_disarm = mode
         if mode is not old:
             self._enter_mode(mode, old)
             log.info("t=%.3f mode %s -> %s", self.t_s, old.name, mode.name)

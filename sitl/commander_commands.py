@@ -83,6 +83,10 @@ class CommandHandlers:
         self._takeoff = TakeoffState.DISARMED
         self._text(6, why)
         self._changed()
+        # UserModeIntention::onDisarm(): back to the last user-selected mode that can arm (after a
+        # Land or RTL: the mode before it; after an OFFBOARD landing: OFFBOARD)
+        if self.mode is not self.mode_after_disarm:
+            self._set_mode(self.mode_after_disarm)
 
     # ------------------------------------------------------------------ modes
     def command_set_mode(self, base_mode: float, main: float, sub: float) -> MavResult:
@@ -116,17 +120,21 @@ class CommandHandlers:
         return self.request_mode(mode)
 
     def request_mode(self, mode: Mode) -> MavResult:
+        """A user's mode change, as ``UserModeIntention::change()`` (src/modules/commander/
+        UserModeIntention.cpp): "Always allow mode change while disarmed"; armed, only a mode that
+        can run now (OFFBOARD needs a fresh offboard signal, the manual modes manual control)."""
         if mode is self.mode:
             self.user_intended_mode = mode
             return MavResult.ACCEPTED
-        if mode is Mode.OFFBOARD and not self.offboard_signal_fresh():
-            self._text(2, "Switching to Offboard is currently not available")
-            return MavResult.TEMPORARILY_REJECTED
-        if mode in MANUAL_MODES and not self.manual_control_available:
-            self._text(2, f"Switching to {mode.name} is currently not available: no manual control")
-            return MavResult.TEMPORARILY_REJECTED
-        if self.terminated and self.armed:
-            return MavResult.TEMPORARILY_REJECTED
+        if self.armed:
+            if mode is Mode.OFFBOARD and not self.offboard_signal_fresh():
+                self._text(2, "Switching to Offboard is currently not available")
+                return MavResult.TEMPORARILY_REJECTED
+            if mode in MANUAL_MODES and not self.manual_control_available:
+                self._text(2, f"Switching to {mode.name} is currently not available: no manual control")
+                return MavResult.TEMPORARILY_REJECTED
+            if self.terminated:
+                return MavResult.TEMPORARILY_REJECTED
         self.failsafe = False
         self._of_lost_latched = False
         self._set_mode(mode)

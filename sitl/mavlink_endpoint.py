@@ -102,6 +102,7 @@ class MavlinkEndpoint(TelemetryBuilders, MavlinkCommands, ParamProtocol):
         self._heartbeat_now = False
         self._signing: tuple | None = None
         self._statustext_queue: list[tuple[int, str]] = []
+        self._statustext_id = 0  # id of the last chunked STATUSTEXT
         # streams built as constructor arguments: msg id -> (message class, args builder). The
         # stream path frames the arguments directly (Port.send_args); build() makes the message.
         self._arg_builders: dict[int, tuple[type, Callable[[], tuple]]] = {
@@ -203,9 +204,9 @@ class MavlinkEndpoint(TelemetryBuilders, MavlinkCommands, ParamProtocol):
         if self._statustext_queue:
             q, self._statustext_queue = self._statustext_queue, []
             for sev, text in q:
-                msg = M.MAVLink_statustext_message(sev, text.encode("ascii", "replace")[:50])
-                for p in self.ports.values():
-                    p.send(msg)
+                for msg in self._statustext_chunks(sev, text):
+                    for p in self.ports.values():
+                        p.send(msg)
         if self._heartbeat_now:
             self._heartbeat_now = False
             msg = self._heartbeat()
@@ -216,6 +217,18 @@ class MavlinkEndpoint(TelemetryBuilders, MavlinkCommands, ParamProtocol):
                 p._emit(now_us)
             if p._param_queue:
                 p._emit_params()
+
+    def _statustext_chunks(self, severity: int, text: str) -> list:
+        """STATUSTEXT as PX4's mavlink module sends a long text (MAVLink 2 chunking, as in
+        src/modules/mavlink/streams/STATUSTEXT.hpp; PX4 main SIH sent its 51-character "Arming
+        denied: Resolve system health failures first" as "...firs" + "t"): 50-byte pieces sharing
+        a nonzero ``id``, their ``chunk_seq`` counting up; <= 50 bytes: one message, ``id`` 0."""
+        raw = text.encode("ascii", "replace")
+        if len(raw) <= 50:
+            return [M.MAVLink_statustext_message(severity, raw, 0, 0)]
+        self._statustext_id = self._statustext_id % 65535 + 1
+        return [M.MAVLink_statustext_message(severity, raw[i:i + 50], self._statustext_id, k)
+                for k, i in enumerate(range(0, len(raw), 50))]
 
     def statustext(self, severity: int, text: str) -> None:
         self._statustext_queue.append((int(severity), str(text)))

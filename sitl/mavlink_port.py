@@ -10,9 +10,11 @@ a stream is due once ``dt > interval - 3/10 of the main-loop delay`` (1.5 ms on 
 450 us early); it sends only a topic sample newer than the one it sent last
 (:data:`sitl.mavlink_telemetry.SOURCE_PERIOD_US`), else it waits for the next one; after a send
 ``_last_sent`` advances by one interval if ``dt < 1.5 interval`` (so the average rate holds), else
-jumps to now. A stream asked for faster than its topic publishes gets the topic's rate, and the
-samples of a stream slower than its topic come on the topic's grid (LOCAL_POSITION_NED at 30 Hz
-from a 125 Hz topic: 32/40 ms apart, median 32 ms, as measured on PX4 main SIH).
+jumps to now. The first send takes the phase of the moment the stream was configured (PX4: of its
+first send, one main-loop period later at most). A stream asked for faster than its topic
+publishes gets the topic's rate, and the samples of a stream slower than its topic come on the
+topic's grid (LOCAL_POSITION_NED at 30 Hz from a 125 Hz topic: 32/40 ms apart, median 32 ms, as
+measured on PX4 main SIH).
 """
 
 from __future__ import annotations
@@ -288,7 +290,10 @@ class Port:
             if self.rate_mult < 1.0 and mid != _HEARTBEAT:  # PX4 never slows its const-rate stream
                 iv = int(iv / self.rate_mult)
             last = st.last_sent_us
-            st.last_sent_us = last + iv if last >= 0 and now_us - last < 1.5 * iv else now_us
+            if last < 0:     # the first send: the stream's phase is when it was configured
+                st.last_sent_us = min(st.due_us, now_us)
+            else:
+                st.last_sent_us = last + iv if now_us - last < 1.5 * iv else now_us
             st.due_us = max(st.last_sent_us + iv - (_EARLY_US if iv > _EARLY_US else 0), now_us + 1)
             heappush(sched, (st.due_us, mid, st))
         if self._schedule is not sched:  # streams reconfigured from inside a receiver

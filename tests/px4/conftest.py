@@ -66,3 +66,52 @@ def px4_defaults(px4_dir: Path, px4_root: Path, tmp_path: Path) -> Iterator[px4s
         yield inst
     finally:
         inst.stop()
+
+
+def _start_sitl(base: Path, params: dict[str, float]):
+    from autopilots import SitlAutopilot
+    ap = SitlAutopilot(px4sitl.free_instance(), base, params=dict(params))
+    ap.start()
+    gcs = ap.gcs()
+    try:
+        gcs.wait_ready(30.0)
+    except TimeoutError:
+        ap.stop()
+        raise AssertionError("our SITL did not come up:\n" + ap.output()[-3000:]) from None
+    return ap
+
+
+def _start_autopilot(request: pytest.FixtureRequest, base: Path):
+    """Real PX4 (skipped with the reason when none is found) or our SITL, on a free instance, with
+    :data:`BASE_PARAMS`."""
+    if request.param == "px4":
+        d = request.getfixturevalue("px4_dir")
+        root = request.getfixturevalue("px4_root")
+        ap = _start(d, root, base, BASE_PARAMS)
+        ap.kind = "px4"
+        ap.vehicle_config = px4sitl.SIH_VEHICLE
+        return ap
+    return _start_sitl(base, BASE_PARAMS)
+
+
+@pytest.fixture(params=["sitl", "px4"])
+def autopilot(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator:
+    """The same scenario against our SITL and against real PX4 (one fresh instance per test):
+    ``.kind`` says which, ``.vehicle_config`` is the companion's vehicle file for it, and
+    :mod:`autopilots` reads each one's own record of the flight."""
+    ap = _start_autopilot(request, tmp_path)
+    try:
+        yield ap
+    finally:
+        ap.stop()
+
+
+@pytest.fixture(scope="module", params=["sitl", "px4"])
+def shared_autopilot(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator:
+    """One instance of each autopilot for a module's short checks that do not fly (boot state,
+    stream rates, arming refusals): one PX4 boot instead of one per check."""
+    ap = _start_autopilot(request, tmp_path_factory.mktemp(f"shared_{request.param}"))
+    try:
+        yield ap
+    finally:
+        ap.stop()

@@ -98,11 +98,15 @@ def _udp_free(port: int) -> bool:
 
 
 def free_instance() -> int:
-    """The lowest PX4 instance 0..9 whose API, GCS and client ports are all free."""
-    for n in range(10):
+    """The lowest PX4 instance 0..9 whose API, GCS and client ports are all free; only those in
+    ``PX4_SITL_INSTANCES`` (e.g. ``3,4``) when it is set, so parallel runs on one machine do not
+    race for the same ports."""
+    env = os.environ.get("PX4_SITL_INSTANCES", "").strip()
+    allowed = [int(x) for x in env.split(",") if x.strip()] if env else range(10)
+    for n in allowed:
         if all(_udp_free(p) for p in (14540 + n, 14580 + n, 18570 + n, 13030 + n, 14280 + n, 19450 + n)):
             return n
-    raise RuntimeError("no free PX4 SITL instance (all 10 port sets in use)")
+    raise RuntimeError(f"no free PX4 SITL instance (port sets {list(allowed)} in use)")
 
 
 @dataclass

@@ -333,12 +333,10 @@ def test_streams_default_rates_and_content():
         "ATTITUDE", "ATTITUDE_QUATERNION", "HIGHRES_IMU", "LOCAL_POSITION_NED", "DISTANCE_SENSOR",
         "EXTENDED_SYS_STATE", "GLOBAL_POSITION_INT", "ALTITUDE", "ATTITUDE_TARGET", "SYS_STATUS",
         "HEARTBEAT")}
-    # PX4's Onboard rates, over a closed 1 s window: the rate or one more, by phase (the samples
-    # come on their topic's grid and the first send sets the phase, as MavlinkStream::update())
-    hz = {"ATTITUDE": 100, "ATTITUDE_QUATERNION": 50, "HIGHRES_IMU": 50, "LOCAL_POSITION_NED": 30,
-          "DISTANCE_SENSOR": 10, "EXTENDED_SYS_STATE": 5, "GLOBAL_POSITION_INT": 50, "ALTITUDE": 10,
-          "ATTITUDE_TARGET": 10, "SYS_STATUS": 5, "HEARTBEAT": 1}
-    assert all(hz[n] <= counts[n] <= hz[n] + 1 for n in hz), counts
+    assert counts == {"ATTITUDE": 101, "ATTITUDE_QUATERNION": 51, "HIGHRES_IMU": 51,
+                      "LOCAL_POSITION_NED": 31, "DISTANCE_SENSOR": 11, "EXTENDED_SYS_STATE": 6,
+                      "GLOBAL_POSITION_INT": 51, "ALTITUDE": 11, "ATTITUDE_TARGET": 11,
+                      "SYS_STATUS": 6, "HEARTBEAT": 2}
     hb = peer.last["HEARTBEAT"]
     assert (hb.type, hb.autopilot, hb.base_mode, hb.system_status) == (2, 12, 1, 3)
     assert hb.custom_mode == 0x03040000  # AUTO_LOITER
@@ -353,9 +351,8 @@ def test_streams_default_rates_and_content():
     assert all((b - a) % 256 == 1 for a, b in zip(seqs, seqs[1:]))
     gpi = peer.last["GLOBAL_POSITION_INT"]
     assert abs(gpi.relative_alt) < 20 and abs(gpi.lat - 473977420) < 1000
-    # stamped with the estimate's sample time (a 2 ms rate tick), the last one within 10 ms of t = 2 s
-    stamp = peer.last["ATTITUDE"].time_boot_ms
-    assert 1988 <= stamp <= 1998 and stamp % 2 == 0, stamp
+    # stamped with the estimate's sample time (the last 2 ms rate tick), emitted at t = 2.000 s
+    assert peer.last["ATTITUDE"].time_boot_ms == 1998
 
 
 def test_set_message_interval_and_requests():

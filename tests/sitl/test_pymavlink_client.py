@@ -465,7 +465,9 @@ def test_cli_writes_result_at_touchdown_and_on_sigterm(tmp_path):
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(10) == 0
         last = json.loads(out.read_text())
-        assert last["t_s"] > first["t_s"] and last["mode"] == "AUTO_LAND"
+        # Land, or (PX4's UserModeIntention::onDisarm) back to Hold once the land detector disarmed
+        assert last["t_s"] > first["t_s"] and (last["mode"] == "AUTO_LAND"
+                                               or (not last["armed"] and last["mode"] == "AUTO_LOITER"))
         assert last["landed_state"] in (1, 4)
     finally:
         if proc.poll() is None:

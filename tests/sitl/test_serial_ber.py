@@ -33,10 +33,7 @@ def _run(ber: float, seconds: float):
             sim.ports["default"].set_receiver(None)   # nothing new; let the queue run out
             drain_s[0] = 0.1
             link.pump()
-            try:
-                got += codec.decode(os.read(fd, 65536))
-            except BlockingIOError:   # the line had already delivered everything
-                pass
+            got += codec.decode(os.read(fd, 65536))
             assert link.tx.queued == 0
         finally:
             os.close(fd)

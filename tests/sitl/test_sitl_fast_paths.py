@@ -140,7 +140,10 @@ class _WalkModel:
                         st[3] = now_us // period
                     out.append(mid)
                     iv, last = st[0], st[2]
-                    st[2] = last + iv if last >= 0 and now_us - last < 1.5 * iv else now_us
+                    if last < 0:
+                        st[2] = min(st[1], now_us)
+                    else:
+                        st[2] = last + iv if now_us - last < 1.5 * iv else now_us
                     st[1] = max(st[2] + iv - (450 if iv > 450 else 0), now_us + 1)
             nxt = min(nxt, st[1])
         self.next_due = nxt

@@ -1,0 +1,152 @@
+"""One interface over the two autopilots the scenario tests fly against: real PX4 SITL (SIH) and our SITL.
+
+:class:`SitlAutopilot` starts ``python -m sitl --start ground --instance N`` on PX4 SITL's port
+scheme (API link 14580+N -> 14540+N, GCS link 18570+N), with the same start parameters as the PX4
+instance, so :class:`px4sitl.Gcs` and :class:`px4sitl.Companion` talk to either unchanged. Each
+autopilot answers the scenario's questions from its *own* record of the flight:
+
+- PX4: its ULog (``vehicle_status``, ``vehicle_land_detected``, SIH ground truth);
+- our SITL: its ``--result`` JSON (``mode_history``, the plant's landing result).
+
+:func:`history` gives ``(t_s, mode name, armed)`` at every change, with PX4's ``nav_state`` mapped to
+our SITL's mode names; :func:`landed_disarmed` and :func:`touchdown` the end of the flight.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import px4sitl
+
+#: vehicle_status.nav_state (PX4 msg/VehicleStatus.msg) -> our SITL's Mode name
+NAV_STATE_NAMES = {0: "MANUAL", 1: "ALTCTL", 2: "POSCTL", 3: "AUTO_MISSION", 4: "AUTO_LOITER",
+                   5: "AUTO_RTL", 10: "ACRO", 14: "OFFBOARD", 15: "STABILIZED", 17: "AUTO_TAKEOFF",
+                   18: "AUTO_LAND", 20: "AUTO_PRECLAND"}
+ARMING_STATE_ARMED = 2
+
+
+@dataclass
+class SitlAutopilot:
+    """Our SITL as a separate real-time process on PX4 SITL instance ``instance``'s ports."""
+    instance: int
+    workdir: Path
+    params: dict[str, float] = field(default_factory=dict)
+    proc: subprocess.Popen | None = None
+    kind = "sitl"
+    #: the companion's vehicle file for this autopilot (None: the default config describes our SITL)
+    vehicle_config: Path | None = None
+    _gcs: Any = None
+
+    @property
+    def api_port(self) -> int:
+        return 14540 + self.instance
+
+    @property
+    def gcs_port(self) -> int:
+        return 18570 + self.instance
+
+    @property
+    def sysid(self) -> int:
+        return 1
+
+    @property
+    def url(self) -> str:
+        return f"udpin://0.0.0.0:{self.api_port}"
+
+    @property
+    def result_path(self) -> Path:
+        return self.workdir / f"sitl_i{self.instance}_result.json"
+
+    @property
+    def out_path(self) -> Path:
+        return self.workdir / f"sitl_i{self.instance}.out"
+
+    def start(self) -> None:
+        args = [px4sitl.PY, "-m", "sitl", "--start", "ground", "--instance", str(self.instance),
+                "--result", str(self.result_path), "--duration", "900"]
+        for k, v in self.params.items():
+            args += ["--param", f"{k}={v}"]
+        with open(self.out_path, "wb") as out:
+            self.proc = subprocess.Popen(args, env=px4sitl.companion_env(), stdout=out,
+                                         stderr=subprocess.STDOUT, cwd=str(px4sitl.REPO))
+
+    def output(self) -> str:
+        return self.out_path.read_text(errors="replace") if self.out_path.exists() else ""
+
+    def gcs(self) -> px4sitl.Gcs:
+        if self._gcs is None:
+            self._gcs = px4sitl.Gcs(self)     # type: ignore[arg-type]
+        return self._gcs
+
+    def stop(self) -> None:
+        """SIGINT (the SITL writes its result and exits), then SIGKILL after 10 s."""
+        if self._gcs is not None:
+            self._gcs.conn.close()
+            self._gcs = None
+        p = self.proc
+        if p is None or p.poll() is not None:
+            return
+        p.send_signal(signal.SIGINT)
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout=5)
+
+    def result(self) -> dict:
+        return json.loads(self.result_path.read_text())
+
+
+def history(ap: Any) -> list[tuple[float, str, bool]]:
+    """``(t_s, mode, armed)`` at start and every change, from the autopilot's own record (call
+    after ``ap.stop()``)."""
+    if getattr(ap, "kind", "px4") == "sitl":
+        return [(h["t_s"], h["mode"], bool(h["armed"])) for h in ap.result()["mode_history"]]
+    ulog = _ulog(ap)
+    return [(t, NAV_STATE_NAMES.get(n, f"nav_state {n}"), a == ARMING_STATE_ARMED)
+            for t, n, a in px4sitl.nav_states(ulog)]
+
+
+def landed_disarmed(ap: Any) -> bool:
+    """At the end: disarmed and the land detector says landed."""
+    if getattr(ap, "kind", "px4") == "sitl":
+        r = ap.result()
+        return (not r["armed"]) and bool(r["px4_landed"])
+    ulog = _ulog(ap)
+    return px4sitl.nav_states(ulog)[-1][2] != ARMING_STATE_ARMED and px4sitl.landed_at_end(ulog)
+
+
+def touchdown(ap: Any) -> px4sitl.Touchdown:
+    """Ground-truth touchdown: PX4's from SIH's ground truth (drift from where OFFBOARD began),
+    our SITL's from its plant (normal speed, attitude error, landing-point error from the target
+    the companion planned at its takeover point)."""
+    if getattr(ap, "kind", "px4") == "sitl":
+        r = ap.result()
+        return px4sitl.Touchdown(r["touchdown_time_s"], r["normal_speed_mps"],
+                                 r["attitude_error_rad"] * 1e3, r["landing_point_error_m"])
+    ulog = _ulog(ap)
+    t_off = next(t for t, n, _ in px4sitl.nav_states(ulog) if n == 14)
+    return px4sitl.ground_truth_touchdown(ulog, int(t_off * 1e6))
+
+
+def _ulog(ap: Any) -> Any:
+    logs = ap.ulogs()
+    assert logs, "PX4 wrote no ULog:\n" + ap.output()[-2000:]
+    return px4sitl.load_ulog(logs[-1])
+
+
+def after(states: list[tuple[float, str, bool]], mode: str) -> list[str]:
+    """The modes from the first ``mode`` on (repeats of a mode with another arming state merged)."""
+    t0 = next(t for t, m, _ in states if m == mode)
+    out: list[str] = []
+    for t, m, _ in states:
+        if t >= t0 and (not out or out[-1] != m):
+            out.append(m)
+    return out
+
+

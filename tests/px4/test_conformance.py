@@ -1,0 +1,121 @@
+"""Our SITL against real PX4 (SIH) on the checks that need no flight: the same test, both autopilots.
+
+One instance of each autopilot serves the module (``shared_autopilot``; PX4 boots once), in file
+order: boot state, then stream rates, then the arming refusals. What PX4 main SIH did here is the
+reference (tests/px4/README.md, ``shared/px4-sitl/README.md``); our SITL must do the same.
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+
+import pytest
+
+from px4sitl import M, PX4_AUTO_LOITER, PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD
+
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]
+
+MAV_RESULT_ACCEPTED, MAV_RESULT_TEMPORARILY_REJECTED = 0, 1
+
+
+def _api(ap):
+    """A companion's socket on the autopilot's API link (PX4 sends to 14540+N)."""
+    from pymavlink import mavutil
+    return mavutil.mavlink_connection(f"udpin:0.0.0.0:{ap.api_port}", source_system=1,
+                                      source_component=191, dialect="common")
+
+
+def _rates(ap, api, gcs, seconds: float) -> dict[str, float]:
+    """Messages per second of each type on the API link over ``seconds`` (backlog drained first)."""
+    while api.recv_match(blocking=False) is not None:
+        pass
+    counts: collections.Counter = collections.Counter()
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        m = api.recv_match(blocking=True, timeout=0.1)
+        gcs.pump(0)
+        if m is not None and m.get_srcSystem() == ap.sysid:
+            counts[m.get_type()] += 1
+    return {k: v / seconds for k, v in counts.items()}
+
+
+def test_boot_on_the_ground_is_hold_disarmed(shared_autopilot):
+    gcs = shared_autopilot.gcs()
+    gcs.wait_ready()
+    assert gcs.mode() == (PX4_MAIN_AUTO, PX4_AUTO_LOITER) and not gcs.armed
+
+
+#: PX4's Onboard defaults (mavlink_main.cpp, MAVLINK_MODE_ONBOARD) that a companion reads, Hz, and
+#: the band each arrived in: on PX4 main SIH (6-10 s windows, load 4.5) ATTITUDE 95-100,
+#: GLOBAL_POSITION_INT 39-43 in the first 20 s after boot and 50 later, the others within 1 %
+DEFAULT_HZ = {"ATTITUDE": (100, 0.9, 1.05), "HIGHRES_IMU": (50, 0.9, 1.05),
+              "GLOBAL_POSITION_INT": (50, 0.7, 1.05), "LOCAL_POSITION_NED": (30, 0.9, 1.05),
+              "ATTITUDE_TARGET": (10, 0.85, 1.1), "DISTANCE_SENSOR": (10, 0.85, 1.1),
+              "EXTENDED_SYS_STATE": (5, 0.8, 1.2)}
+#: SET_MESSAGE_INTERVAL asked -> delivered band (Hz). PX4 main SIH: ATTITUDE 250 -> 200-225 (its
+#: mavlink thread sometimes runs before EKF2 published the tick; our SITL: 250), HIGHRES_IMU 250 ->
+#: 246, LOCAL_POSITION_NED 250 -> 124.5 (a 125 Hz topic), DISTANCE_SENSOR 100 -> 49.8 (50 Hz)
+ASKED = {30: 250.0, 105: 250.0, 32: 250.0, 132: 100.0}
+ASKED_BAND = {"ATTITUDE": (190, 255), "HIGHRES_IMU": (225, 255), "LOCAL_POSITION_NED": (112, 130),
+              "DISTANCE_SENSOR": (45, 53)}
+
+
+def test_stream_rates_default_and_asked_for(shared_autopilot):
+    ap = shared_autopilot
+    gcs = ap.gcs()
+    api = _api(ap)
+    try:
+        api.recv_match(blocking=True, timeout=5)
+        got = _rates(ap, api, gcs, 6.0)
+        print(f"\n{ap.kind} default: " + ", ".join(f"{k} {got.get(k, 0):.1f}" for k in DEFAULT_HZ))
+        for name, (hz, lo, hi) in DEFAULT_HZ.items():
+            assert lo * hz <= got.get(name, 0.0) <= hi * hz, (name, got.get(name))
+        assert 0.6 <= got.get("HEARTBEAT", 0.0) <= 1.4
+        for mid, hz in ASKED.items():
+            api.mav.command_long_send(ap.sysid, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid, 1e6 / hz,
+                                      0, 0, 0, 0, 0)
+        time.sleep(0.5)
+        got = _rates(ap, api, gcs, 6.0)
+        print(f"{ap.kind} asked {ASKED}: " + ", ".join(f"{k} {got.get(k, 0):.1f}" for k in ASKED_BAND))
+        for name, (lo, hi) in ASKED_BAND.items():
+            assert lo <= got.get(name, 0.0) <= hi, (name, got.get(name))
+    finally:
+        for mid in ASKED:     # back to the defaults (interval 0) for the next check
+            api.mav.command_long_send(ap.sysid, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid, 0, 0, 0, 0, 0, 0)
+        api.close()
+
+
+def test_arming_in_offboard_without_a_stream_is_refused_until_hold(shared_autopilot):
+    """OFFBOARD entered on the ground with a setpoint stream, the stream stopped: the vehicle stays
+    in OFFBOARD disarmed (no failsafe while disarmed), arming is refused with PX4's one generic
+    text; selecting Hold makes it armable again (the state an OFFBOARD landing leaves behind)."""
+    ap = shared_autopilot
+    gcs = ap.gcs()
+    api = _api(ap)
+    try:
+        gcs.wait_ready()
+        gcs.arm(timeout_s=30.0)                 # armable in Hold (PX4: once the heading is valid)
+        assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == MAV_RESULT_ACCEPTED
+        gcs.wait(lambda: not gcs.armed, 3.0, "disarmed")
+
+        def stream(seconds: float) -> None:
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                api.mav.set_attitude_target_send(0, ap.sysid, 1, 128, [1, 0, 0, 0], 0, 0, 0, 0.0)
+                gcs.pump(0.02)
+        stream(1.5)
+        assert gcs.set_mode(PX4_MAIN_OFFBOARD, 0, retries=3) == MAV_RESULT_ACCEPTED
+        stream(0.3)
+        gcs.pump(2.0)                           # the stream stopped 2 s ago (COM_OF_LOSS_T 0.5 s)
+        assert gcs.mode() == (PX4_MAIN_OFFBOARD, 0) and not gcs.armed, gcs.mode()
+        n0 = len(gcs.texts)
+        assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == MAV_RESULT_TEMPORARILY_REJECTED
+        gcs.pump(0.5)
+        assert "Arming denied: Resolve system health failures first" in "".join(gcs.texts[n0:]), gcs.texts[n0:]
+        assert not gcs.armed
+        assert gcs.set_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER, retries=3) == MAV_RESULT_ACCEPTED
+        gcs.arm(timeout_s=10.0)
+        assert gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == MAV_RESULT_ACCEPTED
+    finally:
+        api.close()
