@@ -160,8 +160,10 @@ class Commander(OffboardInput, CommandHandlers, FlightTasks):
         self.battery_used_mah = 0.0
         self.battery_current_a = 0.0
         self.messages_rejected = 0
-        #: (t_s, mode name, armed) at the start and at every change: vehicle_status's history
-        self.history: list[tuple[float, str, bool]] = [(self.t_s, self.mode.name, self.armed)]
+        #: (t_s, mode name, armed, estimated NED position m) at the start and at every change: what
+        #: PX4's vehicle_status logs, with where it happened
+        self.history: list[tuple[float, str, bool, tuple]] = [
+            (self.t_s, self.mode.name, self.armed, tuple(self.est.pos))]
 
     # ------------------------------------------------------------------ state accessors
     @property
@@ -214,8 +216,8 @@ class Commander(OffboardInput, CommandHandlers, FlightTasks):
 
     def _changed(self) -> None:
         h = self.history
-        if not h or h[-1][1:] != (self.mode.name, self.armed):
-            h.append((self.t_s, self.mode.name, self.armed))
+        if not h or h[-1][1:3] != (self.mode.name, self.armed):
+            h.append((self.t_s, self.mode.name, self.armed, tuple(self.est.pos)))
         self._on_change()
 
     def _set_mode(self, mode: Mode, intended: bool = True) -> None:

@@ -312,7 +312,8 @@ class Simulation:
             "px4_landed": c.landed,
             "failsafe": c.failsafe,
             "failsafe_events": [e.as_dict() for e in c.failsafe_events],
-            "mode_history": [{"t_s": t, "mode": m, "armed": a} for t, m, a in c.history],
+            "mode_history": [{"t_s": t, "mode": m, "armed": a, "pos_ned_m": list(p)}
+                             for t, m, a, p in c.history],
             "sim_touchdown_t_s": self.touchdown_t_s,
             "seed": self.cfg.seed,
             "link": {name: dict(p.stats) for name, p in self.endpoint.ports.items()},

@@ -15,6 +15,7 @@ our SITL's mode names; :func:`landed_disarmed` and :func:`touchdown` the end of 
 from __future__ import annotations
 
 import json
+import math
 import signal
 import subprocess
 from dataclasses import dataclass, field
@@ -40,6 +41,9 @@ class SitlAutopilot:
     kind = "sitl"
     #: the companion's vehicle file for this autopilot (None: the default config describes our SITL)
     vehicle_config: Path | None = None
+    #: ``companion fly`` options for it: the ground is flat here as in SIH (the default config
+    #: lands on a 10 degree slope)
+    companion_args: tuple[str, ...] = ("--slope-roll-deg", "0")
     _gcs: Any = None
 
     @property
@@ -123,12 +127,15 @@ def landed_disarmed(ap: Any) -> bool:
 
 def touchdown(ap: Any) -> px4sitl.Touchdown:
     """Ground-truth touchdown: PX4's from SIH's ground truth (drift from where OFFBOARD began),
-    our SITL's from its plant (normal speed, attitude error, landing-point error from the target
-    the companion planned at its takeover point)."""
+    our SITL's from its plant (normal speed, attitude error against the flat ground) and its mode
+    history (drift: from its position when OFFBOARD began to where it disarmed)."""
     if getattr(ap, "kind", "px4") == "sitl":
         r = ap.result()
+        hist = r["mode_history"]
+        p0 = next(h["pos_ned_m"] for h in hist if h["mode"] == "OFFBOARD")
+        p1 = hist[-1]["pos_ned_m"]
         return px4sitl.Touchdown(r["touchdown_time_s"], r["normal_speed_mps"],
-                                 r["attitude_error_rad"] * 1e3, r["landing_point_error_m"])
+                                 r["attitude_error_rad"] * 1e3, math.hypot(p1[0] - p0[0], p1[1] - p0[1]))
     ulog = _ulog(ap)
     t_off = next(t for t, n, _ in px4sitl.nav_states(ulog) if n == 14)
     return px4sitl.ground_truth_touchdown(ulog, int(t_off * 1e6))

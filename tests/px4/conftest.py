@@ -90,6 +90,7 @@ def _start_autopilot(request: pytest.FixtureRequest, base: Path):
         ap = _start(d, root, base, BASE_PARAMS)
         ap.kind = "px4"
         ap.vehicle_config = px4sitl.SIH_VEHICLE
+        ap.companion_args = ()
         return ap
     return _start_sitl(base, BASE_PARAMS)
 

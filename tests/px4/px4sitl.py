@@ -310,9 +310,9 @@ class Touchdown:
     tilt_mrad: float
     drift_m: float
 
-    def line(self, label: str) -> str:
+    def line(self, label: str, source: str = "PX4 ground truth") -> str:
         return (f"{label}: touchdown {self.v_down_m_s:.3f} m/s down, tilt {self.tilt_mrad:.1f} mrad, "
-                f"drift {self.drift_m:.3f} m (PX4 ground truth)")
+                f"drift {self.drift_m:.3f} m ({source})")
 
 
 def _tilt_mrad(q0: float, q1: float, q2: float, q3: float) -> float:

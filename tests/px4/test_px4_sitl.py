@@ -4,6 +4,11 @@ Each test starts its own PX4 instance (conftest), runs ``companion fly`` / ``com
 user would, stops PX4 and reads the ULog PX4 wrote for the armed period: ground truth
 (``vehicle_local_position_groundtruth``, ``vehicle_attitude_groundtruth``), ``vehicle_status``
 and ``vehicle_land_detected``. Touchdown numbers are printed (``pytest -s``) for the README.
+
+The scenarios that our SITL must fly the same way (full mission from the ground, takeover with
+both backends, a GCS mode switch mid-landing) take the ``autopilot`` fixture: each runs once
+against our SITL and once against PX4, asserting on that autopilot's own record
+(:mod:`autopilots`: PX4's ULog, our SITL's ``--result``).
 """
 
 from __future__ import annotations
@@ -16,8 +21,9 @@ from pathlib import Path
 
 import pytest
 
+import autopilots
 import px4sitl
-from px4sitl import (NAV_STATE_AUTO_LAND, NAV_STATE_AUTO_LOITER, NAV_STATE_AUTO_TAKEOFF, NAV_STATE_OFFBOARD, PX4_AUTO_LOITER,
+from px4sitl import (NAV_STATE_AUTO_LAND, NAV_STATE_AUTO_LOITER, NAV_STATE_OFFBOARD, PX4_AUTO_LOITER,
                      PX4_MAIN_AUTO, Companion, Px4)
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
@@ -58,41 +64,43 @@ def _landed_disarmed(ulog) -> None:
     assert px4sitl.landed_at_end(ulog), "vehicle_land_detected.landed is false at the end"
 
 
+def _landing_ok(ap, label: str) -> list[tuple[float, str, bool]]:
+    """The autopilot's own record: landed and disarmed at the end, still in OFFBOARD (PX4 stays
+    there after an OFFBOARD landing), touchdown within the bounds; returns its mode history."""
+    ap.stop()
+    assert autopilots.landed_disarmed(ap), f"{ap.kind}: not landed and disarmed at the end"
+    states = autopilots.history(ap)
+    assert states[-1][1:] == ("OFFBOARD", False), states[-3:]
+    td = autopilots.touchdown(ap)
+    print("\n" + td.line(f"{ap.kind} {label}",
+                          "PX4 ground truth" if ap.kind == "px4" else "our SITL's plant"))
+    assert td.v_down_m_s <= MAX_TOUCHDOWN_DOWN_M_S and td.tilt_mrad <= MAX_TOUCHDOWN_TILT_MRAD
+    assert td.drift_m <= MAX_DRIFT_M
+    return states
+
+
 @pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
-def test_takeover_after_our_takeoff_lands_and_disarms(px4, backend, tmp_path):
-    _hover(px4)
-    comp = Companion(px4, "--takeover", backend=backend, log=tmp_path / "fly.mcap")
+def test_takeover_after_our_takeoff_lands_and_disarms(autopilot, backend, tmp_path):
+    _hover(autopilot)
+    comp = Companion(autopilot, "--takeover", *autopilot.companion_args, backend=backend,
+                     log=tmp_path / "fly.mcap", config=autopilot.vehicle_config)
     rc, out, err = comp.finish(90.0)
-    px4.stop()
     assert rc == 0, err[-3000:]
     assert "landed and disarmed" in out
-    ulog = _ulog(px4)
-    _landed_disarmed(ulog)
-    states = px4sitl.nav_states(ulog)
-    t_off = next(t for t, n, _ in states if n == NAV_STATE_OFFBOARD)
-    td = px4sitl.ground_truth_touchdown(ulog, int(t_off * 1e6))
-    print("\n" + td.line(f"takeover {backend}"))
-    assert td.v_down_m_s <= MAX_TOUCHDOWN_DOWN_M_S and td.tilt_mrad <= MAX_TOUCHDOWN_TILT_MRAD
-    assert td.drift_m <= MAX_DRIFT_M
+    _landing_ok(autopilot, f"takeover {backend}")
 
 
-def test_full_mission_from_the_ground(px4, tmp_path):
-    comp = Companion(px4, log=tmp_path / "fly.mcap")
+def test_full_mission_from_the_ground(autopilot, tmp_path):
+    comp = Companion(autopilot, *autopilot.companion_args, log=tmp_path / "fly.mcap",
+                     config=autopilot.vehicle_config)
     rc, out, err = comp.finish(120.0)
-    px4.stop()
     assert rc == 0, err[-3000:]
-    # the mission waited through PX4's landed_state TAKEOFF and its Hold afterwards
+    # the mission waited through the landed_state TAKEOFF and the Hold afterwards
     assert "mission: takeoff " in err and "mission: hover_before_takeover " in err
-    ulog = _ulog(px4)
-    _landed_disarmed(ulog)
-    states = px4sitl.nav_states(ulog)
-    t_off = next(t for t, n, _ in states if n == NAV_STATE_OFFBOARD)
-    t_takeoff = px4sitl.first_time(ulog, "vehicle_status", "nav_state", NAV_STATE_AUTO_TAKEOFF)
-    assert t_takeoff is not None and t_takeoff < t_off
-    td = px4sitl.ground_truth_touchdown(ulog, int(t_off * 1e6))
-    print("\n" + td.line("full mission pymavlink"))
-    assert td.v_down_m_s <= MAX_TOUCHDOWN_DOWN_M_S and td.tilt_mrad <= MAX_TOUCHDOWN_TILT_MRAD
-    assert td.drift_m <= MAX_DRIFT_M
+    states = _landing_ok(autopilot, "full mission pymavlink")
+    modes = [m for _, m, _ in states]
+    assert modes[0] == "AUTO_LOITER" and "AUTO_TAKEOFF" in modes
+    assert modes.index("AUTO_TAKEOFF") < modes.index("OFFBOARD")
 
 
 def _params(px4: Px4, action: str, *files: str) -> subprocess.CompletedProcess:
@@ -123,9 +131,10 @@ def test_params_check_and_apply_with_the_shipped_files(px4_defaults):
         gcs.close()
 
 
-def _fly_until_landing(px4: Px4, tmp_path: Path, *args: str, url: str | None = None) -> Companion:
+def _fly_until_landing(px4: Px4, tmp_path: Path, *args: str, url: str | None = None,
+                       config: Path | None = px4sitl.SIH_VEHICLE) -> Companion:
     _hover(px4)
-    comp = Companion(px4, "--takeover", *args, url=url, log=tmp_path / "fly.mcap")
+    comp = Companion(px4, "--takeover", *args, url=url, log=tmp_path / "fly.mcap", config=config)
     comp.wait_state("landing", 40.0)
     return comp
 
@@ -160,17 +169,18 @@ def _in_hold_then_land(gcs) -> None:
     gcs.wait(lambda: not gcs.armed, 40.0, "Land and disarm")
 
 
-def _offboard_then_hold(px4: Px4) -> None:
-    """PX4's own log: from OFFBOARD straight to Hold."""
-    px4.stop()
-    after = _after_offboard(ulog := _ulog(px4), px4sitl.nav_states(ulog))
-    assert after[:2] == [NAV_STATE_OFFBOARD, NAV_STATE_AUTO_LOITER], after
+def _offboard_then_hold(ap) -> None:
+    """The autopilot's own record: from OFFBOARD straight to Hold."""
+    ap.stop()
+    after = autopilots.after(autopilots.history(ap), "OFFBOARD")
+    assert after[:2] == ["OFFBOARD", "AUTO_LOITER"], after
 
 
-def test_gcs_mode_switch_mid_landing_companion_stands_down(px4, tmp_path):
-    comp = _fly_until_landing(px4, tmp_path)
+def test_gcs_mode_switch_mid_landing_companion_stands_down(autopilot, tmp_path):
+    comp = _fly_until_landing(autopilot, tmp_path, *autopilot.companion_args,
+                              config=autopilot.vehicle_config)
     time.sleep(0.5)
-    gcs = px4.gcs()
+    gcs = autopilot.gcs()
     try:
         gcs.wait_ready()
         assert gcs.set_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER, retries=3) == 0
@@ -181,7 +191,7 @@ def test_gcs_mode_switch_mid_landing_companion_stands_down(px4, tmp_path):
     finally:
         gcs.close()
         comp.finish(5.0)        # never leave the companion (and its pipes) behind on a failure
-    _offboard_then_hold(px4)
+    _offboard_then_hold(autopilot)
 
 
 def test_ctrl_c_mid_landing_hands_the_vehicle_to_hold(px4, tmp_path):
