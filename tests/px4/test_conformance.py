@@ -47,10 +47,11 @@ def test_boot_on_the_ground_is_hold_disarmed(shared_autopilot):
 
 
 #: PX4's Onboard defaults (mavlink_main.cpp, MAVLINK_MODE_ONBOARD) that a companion reads, Hz, and
-#: the band each arrived in: on PX4 main SIH (6-10 s windows, load 4.5) ATTITUDE 95-100,
-#: GLOBAL_POSITION_INT 39-43 in the first 20 s after boot and 50 later, the others within 1 %
-DEFAULT_HZ = {"ATTITUDE": (100, 0.9, 1.05), "HIGHRES_IMU": (50, 0.9, 1.05),
-              "GLOBAL_POSITION_INT": (50, 0.7, 1.05), "LOCAL_POSITION_NED": (30, 0.9, 1.05),
+#: the band each arrived in: on PX4 main SIH (6-10 s windows, load 3-5 from other jobs)
+#: ATTITUDE 87-100, GLOBAL_POSITION_INT 35-43 in the first 20 s after boot and 50 later, the
+#: others within 1 %
+DEFAULT_HZ = {"ATTITUDE": (100, 0.8, 1.05), "HIGHRES_IMU": (50, 0.9, 1.05),
+              "GLOBAL_POSITION_INT": (50, 0.6, 1.05), "LOCAL_POSITION_NED": (30, 0.9, 1.05),
               "ATTITUDE_TARGET": (10, 0.85, 1.1), "DISTANCE_SENSOR": (10, 0.85, 1.1),
               "EXTENDED_SYS_STATE": (5, 0.8, 1.2)}
 #: SET_MESSAGE_INTERVAL asked -> delivered band (Hz). PX4 main SIH: ATTITUDE 250 -> 200-225 (its
