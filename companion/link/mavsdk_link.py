@@ -505,11 +505,14 @@ class MavsdkLink(MavsdkParams):
         if len(params) > 7:
             raise ValueError(f"COMMAND_LONG takes at most 7 params, got {len(params)}")
         p = [float(v) for v in params] + [0.0] * (7 - len(params))
-        if not all(math.isfinite(v) for v in p):
-            raise ValueError("MavlinkDirect JSON cannot carry NaN/inf params")
+        if any(math.isinf(v) for v in p):
+            raise ValueError("MavlinkDirect JSON cannot carry inf params")
+        # NaN ("not given", e.g. MAV_CMD_NAV_TAKEOFF's position) as JSON null: MAVSDK 4.1 sends a
+        # null float field as NaN (measured on the wire); a NaN literal is INVALID_FIELD and the
+        # string "nan" becomes 0.0
         fields = {"target_system": self.target_system, "target_component": self.target_component,
                   "command": int(command), "confirmation": 0,
-                  **{f"param{i + 1}": v for i, v in enumerate(p)}}
+                  **{f"param{i + 1}": (None if math.isnan(v) else v) for i, v in enumerate(p)}}
         msg = MavlinkMessage("COMMAND_LONG", self.sysid, self.compid, self.target_system,
                              self.target_component, json.dumps(fields))
         assert self._loop is not None

@@ -184,6 +184,13 @@ def test_mavsdk_link_command_timeout_and_command_long() -> None:
             with pytest.raises(CommandRejected) as ei:
                 await link.command_long(12345)              # fake: UNSUPPORTED
             assert ei.value.result == 3
+            # NaN params ("not given", as NAV_TAKEOFF's position) reach the autopilot as NaN
+            with pytest.raises(CommandRejected):
+                await link.command_long(12346, math.nan, 2.0, math.nan)
+            sent = [m for m in commands(fa, 12346)][-1]
+            assert math.isnan(sent.param1) and sent.param2 == 2.0 and math.isnan(sent.param3)
+            with pytest.raises(ValueError, match="inf"):
+                await link.command_long(12346, math.inf)
             fa.fake.drop_commands.add(400)
             t0 = time.monotonic()
             with pytest.raises(LinkTimeout):
