@@ -93,7 +93,11 @@ def test_params_defaults_types_and_hover_from_vehicle():
     assert ps["COM_OBL_RC_ACT"] == 0 and ps.type_of("COM_OBL_RC_ACT") == INT32
     assert ps["MPC_THR_HOVER"] == pytest.approx(veh.hover_thrust_norm, abs=1e-6)
     assert ps["MC_ROLLRATE_P"] == pytest.approx(0.15) and ps["MC_RR_INT_LIM"] == pytest.approx(0.3)
-    assert ps["MPC_MANTHR_MIN"] == pytest.approx(0.08) and ps["LNDMC_TRIG_TIME"] == 1.0
+    assert ps["MPC_MANTHR_MIN"] == pytest.approx(0.08)
+    # the land detector parameters of current PX4 main (LNDMC_TRIG_TIME removed by PX4 PR #25251)
+    assert {n for n in ps.names() if n.startswith("LNDMC_")} == {
+        "LNDMC_ALT_GND", "LNDMC_ROT_MAX", "LNDMC_XY_VEL_MAX", "LNDMC_Z_VEL_MAX"}
+    assert ps["LNDMC_Z_VEL_MAX"] == pytest.approx(0.25) and ps["LNDMC_ALT_GND"] == pytest.approx(2.0)
     assert ps.names() == sorted(ps.names()) and len(ps) == len(ps.names())
     assert all(ps.type_of(n) in (INT32, REAL32) and len(n) <= 16 for n in ps.names())
 

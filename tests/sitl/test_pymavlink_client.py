@@ -321,7 +321,7 @@ def test_offboard_landing_needs_low_thrust_then_land_auto_disarm():
     cl.sp = (0.0, 0.0, 0.0, 0.2)
     cl.run(2.0)
     assert cl.last["EXTENDED_SYS_STATE"].landed_state == 2 and sim.commander.armed
-    # cut the thrust: landed after the staged hysteresis (about LNDMC_TRIG_TIME), disarmed
+    # cut the thrust: landed after the staged hysteresis (1 s: three stages of 1/3 s), disarmed
     # COM_DISARM_LAND later
     cl.sp = (0.0, 0.0, 0.0, 0.05)
     t_cut = sim.t_s
@@ -465,7 +465,9 @@ def test_cli_writes_result_at_touchdown_and_on_sigterm(tmp_path):
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(10) == 0
         last = json.loads(out.read_text())
-        assert last["t_s"] > first["t_s"] and last["mode"] == "AUTO_LAND"
+        # Land, or (PX4's UserModeIntention::onDisarm) back to Hold once the land detector disarmed
+        assert last["t_s"] > first["t_s"] and (last["mode"] == "AUTO_LAND"
+                                               or (not last["armed"] and last["mode"] == "AUTO_LOITER"))
         assert last["landed_state"] in (1, 4)
     finally:
         if proc.poll() is None:
