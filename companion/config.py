@@ -85,8 +85,9 @@ class SlopeConfig:
     pitch_deg: float = 0.0
 
     def __post_init__(self) -> None:
-        _check_range("slope", self, "roll_deg", -30.0, 30.0)
-        _check_range("slope", self, "pitch_deg", -30.0, 30.0)
+        # deg: +-45 is the SITL world's limit; the campaign's stress envelope goes to 35 deg
+        _check_range("slope", self, "roll_deg", -45.0, 45.0)
+        _check_range("slope", self, "pitch_deg", -45.0, 45.0)
 
 
 @dataclass(frozen=True)

@@ -50,7 +50,7 @@ def _add_demo(sub: Any) -> None:
     demo.add_argument("--json", action="store_true", help="print the figures as one JSON object on the last line")
     demo.add_argument("--campaign-run", metavar="SEED:INDEX",
                       help="replay run INDEX of `companion campaign --seed SEED` bit for bit")
-    demo.add_argument("--envelope", metavar="FILE", help="with --campaign-run: the campaign's envelope file")
+    demo.add_argument("--envelope", metavar="FILE", help="with --campaign-run: the campaign's envelope file (or a shipped one's name: stress)")
     demo.add_argument("--seeds", type=int, metavar="N",
                       help="run N seeds (from --seed) per variant and print the mean of every figure "
                            "(|error| means for the signed touchdown errors); no log")

@@ -119,7 +119,7 @@ class PlantConfig:
     range_offset_m: float = 0.0  # m, rangefinder calibration error added to every reading (before the limits)
     ground_effect: bool = True
     ground_effect_max: float = 1.25  # -, cap of the ground-effect thrust factor
-    friction_mu: float = 0.6  # -, Coulomb friction coefficient
+    friction_mu: float = 0.6  # -, Coulomb friction coefficient (feet on the surface; campaign condition friction_mu)
     contact_stiffness_n_m: float = 1.0e4  # N/m, per contact point (normal and tangential)
     contact_damping_ratio: float = 1.0  # -, of critical damping for m/4 per point
     tip_angle_deg: float = 60.0  # deg, tilt from the surface normal that counts as tipped
@@ -128,7 +128,7 @@ class PlantConfig:
     def __post_init__(self) -> None:
         if self.start not in START_MODES:
             raise ValueError(f"start: expected one of {START_MODES}, got {self.start!r}")
-        for name in ("start_height_m", "ground_effect_max", "contact_stiffness_n_m", "max_substep_s"):
+        for name in ("start_height_m", "ground_effect_max", "contact_stiffness_n_m", "max_substep_s", "friction_mu"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: expected finite > 0, got {v!r}")

@@ -1,17 +1,21 @@
 """companion campaign: a Monte Carlo landing campaign on the lockstep SITL, scaled out on Dask.
 
 Each run is one lockstep landing (``companion demo``'s path: real MAVLink bytes, the PX4-like SITL)
-with conditions drawn from the envelope (a TOML file; the shipped defaults: slope roll and pitch
-0-30 deg, mass / inertia +-20 %, thrust coefficient +-15 %, CoM offset up to 10 mm, wind 0-3 m/s
-with gusts, sensor noise x0.5-2, latency 0-30 ms, start height 0.7-1.5 m, attitude / rate kick at
-t0, yaw misalignment +-15 deg), seeded from (--seed, run index): the same seed gives the same
+with conditions drawn from the envelope (a TOML file; the shipped defaults: slope inclination
+0-25 deg towards any azimuth, foot friction mu 0.5-0.9, mass / inertia +-20 %, thrust coefficient
++-15 %, CoM offset up to 10 mm, wind 0-3 m/s with gusts, sensor noise x0.5-2, latency 0-40 ms to PX4
+and 0-20 ms back, start height 0.7-1.5 m, attitude / rate kick at t0, yaw misalignment +-15 deg;
+--envelope stress: inclination to 35 deg, mu 0.4-1.0, latency to 60 ms, for finding the edge),
+seeded from (--seed, run index): the same seed gives the same
 conditions and the same landings. Success is judged on the SITL's ground truth
 (harness.campaign.success).
 
 Writes to --out: runs.csv (one row per run: seed, conditions, verdict, metrics, replay command),
-summary.json / summary.md (success rate with Wilson and Clopper-Pearson intervals, p50/p95/p99 of
+summary.json / summary.md (success rate with Wilson and Clopper-Pearson intervals and the one-sided
+Wilson lower bound, first-attempt success (no go-around) separately, p50/p95/p99 of
 every metric, where in the envelope it fails, the worst runs with the command replaying each),
-PNG plots, and the envelope(s) used. --sweep KEY=V1,V2,... runs the same seeds once per value
+PNG plots (edge_maps.png: success over inclination x latency and inclination x friction, with the
+friction angle atan(mu) drawn), and the envelope(s) used. --sweep KEY=V1,V2,... runs the same seeds once per value
 (a condition of the envelope, "rc", or any config key such as controller.rc_f_roll) and compares
 them pairwise. --replay SEED:INDEX re-runs one landing here, bit for bit.
 
@@ -73,7 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--first-index", type=int, default=0,
                     help="run indices are FIRST..FIRST+RUNS-1 (extend or split a campaign; default 0)")
     ap.add_argument("--out", metavar="DIR", help="output directory (created)")
-    ap.add_argument("--envelope", metavar="FILE", help="envelope TOML (default: the shipped one)")
+    ap.add_argument("--envelope", metavar="FILE|NAME",
+                    help="envelope TOML, or a shipped one by name: default, stress (default: default)")
     ap.add_argument("--workers", type=int, default=2, help="LocalCluster worker processes (default 2)")
     ap.add_argument("--scheduler", metavar="ADDRESS",
                     help="use a running Dask cluster, e.g. tcp://host:8786, instead of a LocalCluster")
@@ -203,7 +208,9 @@ def _replay(args: argparse.Namespace) -> int:
     finally:
         rec.close()
     c = sample_conditions(seed, index, load_envelope(args.envelope))
-    print(f"campaign run {seed}:{index}: slope {c.slope_roll_deg:.2f}° roll / {c.slope_pitch_deg:.2f}° pitch, "
+    print(f"campaign run {seed}:{index}: slope {c.slope_inclination_deg:.2f}° falling towards "
+          f"{c.slope_azimuth_deg:.0f}° ({c.slope_roll_deg:.2f}° roll / {c.slope_pitch_deg:.2f}° pitch), "
+          f"friction mu {c.friction_mu:.2f}, "
           f"from {c.start_height_m:.2f} m, mass x{c.mass_factor:.3f}, thrust coeff x{c.thrust_coeff_factor:.3f}, "
           f"CoM offset {1e3 * c.com_offset_m:.1f} mm, wind {c.wind_speed_m_s:.2f} m/s, latency {c.latency_ms:.1f} ms")
     print(demo_table([(f"run {index}", res.metrics)]))

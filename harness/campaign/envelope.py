@@ -10,6 +10,22 @@ An envelope file has two tables (see ``envelope.toml`` beside this module, the d
 * ``[conditions]``: ``name = [low, high]`` (uniform on the closed range) or ``name = value``
   (fixed), for every name in :data:`CONDITIONS`; a name left out keeps its default range.
 
+The slope is drawn one of two ways (never both in one file):
+
+* ``slope_inclination_deg`` + ``slope_azimuth_deg`` (the defaults): the angle of the patch's normal
+  to the vertical and the fall-line (downhill) direction, 0 = north, 90 = east;
+  ``slope_roll_deg`` / ``slope_pitch_deg`` are then derived (:func:`roll_pitch_from_inclination`);
+* ``slope_roll_deg`` + ``slope_pitch_deg`` (the names of the first envelope, still read): the
+  patch as a vehicle attitude, inclination and azimuth derived. A file that uses these names gets
+  the first envelope's values for what it leaves out of the slope pair (0-30 deg) and
+  ``friction_mu = 0.6`` (the SITL's fixed value then) unless it sets it, so an old file draws what
+  it drew.
+
+Shipped envelopes, by name instead of a path (:func:`load_envelope`): ``default`` (this
+directory's ``envelope.toml``) and ``stress`` (``envelope_stress.toml``: the first envelope's
+ranges with inclinations to 35 deg, friction on both sides of the slope, latency to 60 ms; for
+finding the edge).
+
 Determinism. Run ``index`` of a campaign with seed ``seed`` draws condition ``name`` from its own
 generator, ``numpy.random.default_rng(SeedSequence([seed, index, crc32(name)]))``, and the
 simulation's own seed (disturbances, sensor noise) from ``SeedSequence([seed, index])``. So the
@@ -35,11 +51,25 @@ from companion.errors import ConfigError
 from sitl.vehicle_file import is_path_spec, load_vehicle
 
 DEFAULT_ENVELOPE_NAME = "envelope.toml"
+# shipped envelopes a user can name instead of giving a path (``--envelope stress``)
+SHIPPED_ENVELOPES = {"default": DEFAULT_ENVELOPE_NAME, "stress": "envelope_stress.toml"}
+
+SLOPE_ANGLES = ("slope_inclination_deg", "slope_azimuth_deg")   # the slope drawn as angle + fall line
+SLOPE_ROLL_PITCH = ("slope_roll_deg", "slope_pitch_deg")        # ... or as a vehicle attitude (old names)
+# what a file with the old slope names gets for the old-style keys it leaves out (the first envelope)
+LEGACY_DEFAULTS: dict[str, tuple[float, float]] = {
+    "slope_roll_deg": (0.0, 30.0),      # deg, first envelope
+    "slope_pitch_deg": (0.0, 30.0),     # deg, first envelope
+    "friction_mu": (0.6, 0.6),          # -, the SITL's fixed foot friction before it was a condition
+}
 
 # name -> (hard lower limit, hard upper limit): what the SITL and the companion accept at all.
 CONDITIONS: dict[str, tuple[float, float]] = {
-    "slope_roll_deg": (-30.0, 30.0),        # deg (companion SlopeConfig limit)
-    "slope_pitch_deg": (-30.0, 30.0),       # deg
+    "slope_inclination_deg": (0.0, 45.0),   # deg (sitl.world SLOPE_LIMIT_DEG)
+    "slope_azimuth_deg": (-360.0, 720.0),   # deg
+    "slope_roll_deg": (-45.0, 45.0),        # deg (companion SlopeConfig / sitl.world limit)
+    "slope_pitch_deg": (-45.0, 45.0),       # deg
+    "friction_mu": (0.05, 2.0),             # - (foot-surface Coulomb coefficient)
     "mass_factor": (0.2, 5.0),              # -
     "inertia_x_factor": (0.2, 5.0),         # -
     "inertia_y_factor": (0.2, 5.0),         # -
@@ -65,10 +95,16 @@ CONDITIONS: dict[str, tuple[float, float]] = {
 
 @dataclass(frozen=True, slots=True)
 class Conditions:
-    """One run's sampled conditions (units in the names; see ``envelope.toml`` for their meaning)."""
+    """One run's sampled conditions (units in the names; see ``envelope.toml`` for their meaning).
 
+    Both slope descriptions are filled in: the drawn pair and the one derived from it.
+    """
+
+    slope_inclination_deg: float
+    slope_azimuth_deg: float
     slope_roll_deg: float
     slope_pitch_deg: float
+    friction_mu: float
     mass_factor: float
     inertia_x_factor: float
     inertia_y_factor: float
@@ -95,13 +131,42 @@ class Conditions:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
     @property
-    def slope_inclination_deg(self) -> float:
-        """Angle between the patch's normal and the vertical (deg)."""
-        phi, theta = math.radians(self.slope_roll_deg), math.radians(self.slope_pitch_deg)
-        return math.degrees(math.acos(max(-1.0, min(1.0, math.cos(phi) * math.cos(theta)))))
+    def friction_angle_deg(self) -> float:
+        """atan(friction_mu), deg: steeper slopes slide whatever the controller does."""
+        return math.degrees(math.atan(self.friction_mu))
 
 
 assert tuple(CONDITIONS) == tuple(f.name for f in dataclasses.fields(Conditions))[:-1]
+
+
+def roll_pitch_from_inclination(inclination_deg: float, azimuth_deg: float) -> tuple[float, float]:
+    """(slope_roll_deg, slope_pitch_deg) of the plane with that inclination and fall-line azimuth.
+
+    The upward normal leans towards the fall line: ``n_up = (sin a cos b, sin a sin b, -cos a)``
+    (NED, ``a`` inclination, ``b`` azimuth); :mod:`sitl.world` writes it ``(-cos phi sin theta,
+    sin phi, -cos phi cos theta)``, so ``phi = asin(sin a sin b)``, ``theta = atan2(-sin a cos b,
+    cos a)``. Azimuth 90 (falls to east) is a pure roll slope, 180 (falls to south) a pure pitch one.
+    """
+    a, b = math.radians(inclination_deg), math.radians(azimuth_deg)
+    phi = math.asin(max(-1.0, min(1.0, math.sin(a) * math.sin(b))))
+    theta = math.atan2(-math.sin(a) * math.cos(b), math.cos(a))
+    return math.degrees(phi), math.degrees(theta)
+
+
+def inclination_from_roll_pitch(roll_deg: float, pitch_deg: float) -> tuple[float, float]:
+    """(slope_inclination_deg, slope_azimuth_deg in [0, 360)) of a roll/pitch slope (inverse of
+    :func:`roll_pitch_from_inclination`; azimuth 0 for a level patch)."""
+    phi, theta = math.radians(roll_deg), math.radians(pitch_deg)
+    incl = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(phi) * math.cos(theta)))))
+    n_n, n_e = -math.cos(phi) * math.sin(theta), math.sin(phi)
+    az = math.degrees(math.atan2(n_e, n_n)) % 360.0 if math.hypot(n_n, n_e) > 1e-12 else 0.0
+    return incl, az
+
+
+def drawn_names(slope: str) -> tuple[str, ...]:
+    """The conditions an envelope draws, in order, with the slope as ``"angles"`` or ``"roll_pitch"``."""
+    skip = SLOPE_ROLL_PITCH if slope == "angles" else SLOPE_ANGLES
+    return tuple(n for n in CONDITIONS if n not in skip)
 
 
 @dataclass(frozen=True)
@@ -111,7 +176,8 @@ class Envelope:
     Parameters
     ----------
     ranges : tuple of (name, low, high)
-        One entry per name in :data:`CONDITIONS`, in that order; ``low == high`` is a fixed value.
+        One entry per drawn condition (:func:`drawn_names`: every name in :data:`CONDITIONS`, in
+        that order, with one of the two slope pairs); ``low == high`` is a fixed value.
     max_sim_s : float
         Simulated-time limit of one landing, s.
     source : str
@@ -132,8 +198,10 @@ class Envelope:
 
     def __post_init__(self) -> None:
         names = tuple(r[0] for r in self.ranges)
-        if names != tuple(CONDITIONS):
-            raise ConfigError(f"envelope: expected the conditions {list(CONDITIONS)} in order, got {list(names)}")
+        if names not in (drawn_names("angles"), drawn_names("roll_pitch")):
+            raise ConfigError(f"envelope: expected the conditions {list(drawn_names('angles'))} in order "
+                              f"(or with {', '.join(SLOPE_ROLL_PITCH)} for {', '.join(SLOPE_ANGLES)}), "
+                              f"got {list(names)}")
         for name, lo, hi in self.ranges:
             lim_lo, lim_hi = CONDITIONS[name]
             if not (math.isfinite(lo) and math.isfinite(hi)):
@@ -159,6 +227,11 @@ class Envelope:
             return None
         return _load_vehicle(self.vehicle)
 
+    @property
+    def slope(self) -> str:
+        """How the slope is drawn: ``"angles"`` (inclination + azimuth) or ``"roll_pitch"``."""
+        return "angles" if any(r[0] == SLOPE_ANGLES[0] for r in self.ranges) else "roll_pitch"
+
     def range_of(self, name: str) -> tuple[float, float]:
         for n, lo, hi in self.ranges:
             if n == name:
@@ -169,7 +242,14 @@ class Envelope:
         """The same envelope with condition ``name`` fixed to ``value`` (a sweep variant)."""
         if name not in CONDITIONS:
             raise ConfigError(f"unknown condition {name!r}; known: {', '.join(CONDITIONS)}")
-        rng = tuple((n, float(value), float(value)) if n == name else (n, lo, hi) for n, lo, hi in self.ranges)
+        ranges = {n: (lo, hi) for n, lo, hi in self.ranges}
+        if name not in ranges:   # the other slope pair: switch to it, as a file naming it would
+            ranges = _switch_slope(ranges, "roll_pitch" if name in SLOPE_ROLL_PITCH else "angles")
+            if name in SLOPE_ANGLES:
+                _fill_angles(ranges)
+        ranges[name] = (float(value), float(value))
+        slope = "roll_pitch" if SLOPE_ROLL_PITCH[0] in ranges else "angles"
+        rng = tuple((n, *ranges[n]) for n in drawn_names(slope))
         return dataclasses.replace(self, ranges=rng, source=f"{self.source} with {name}={value:g}")
 
     def to_toml(self) -> str:
@@ -186,8 +266,8 @@ class Envelope:
         return "\n".join(out) + "\n"
 
 
-def _default_text() -> str:
-    return resources.files("harness.campaign").joinpath(DEFAULT_ENVELOPE_NAME).read_text()
+def _shipped_text(file_name: str = DEFAULT_ENVELOPE_NAME) -> str:
+    return resources.files("harness.campaign").joinpath(file_name).read_text()
 
 
 def parse_envelope(text: str, source: str = "<string>", base: Envelope | None = None) -> Envelope:
@@ -217,16 +297,42 @@ def _loads(text: str, source: str) -> dict[str, Any]:
     return data
 
 
+def _switch_slope(ranges: dict[str, tuple[float, float]], slope: str) -> dict[str, tuple[float, float]]:
+    """``ranges`` with the slope drawn as ``slope``: the other pair dropped; switching to the old
+    roll/pitch names brings the first envelope's values (:data:`LEGACY_DEFAULTS`)."""
+    out = {n: r for n, r in ranges.items() if n not in (SLOPE_ROLL_PITCH if slope == "angles" else SLOPE_ANGLES)}
+    if slope == "roll_pitch" and SLOPE_ROLL_PITCH[0] not in ranges:
+        out.update(LEGACY_DEFAULTS)
+    return out
+
+
+def _fill_angles(ranges: dict[str, tuple[float, float]]) -> None:
+    """Slope angles a roll/pitch base does not have: the shipped defaults'."""
+    for n in SLOPE_ANGLES:
+        if n not in ranges:
+            ranges[n] = default_envelope().range_of(n)
+
+
 def _parse(data: dict[str, Any], source: str, base: Envelope | None) -> Envelope:
     ranges: dict[str, tuple[float, float]] = {n: (lo, hi) for n, lo, hi in base.ranges} if base else {}
     cond = data.get("conditions", {})
     if not isinstance(cond, dict):
         raise ConfigError(f"envelope {source}: conditions: expected a table")
+    old = [n for n in SLOPE_ROLL_PITCH if n in cond]
+    new = [n for n in SLOPE_ANGLES if n in cond]
+    if old and new:
+        raise ConfigError(f"envelope {source}: conditions {', '.join(old + new)}: give the slope either as "
+                          f"{' + '.join(SLOPE_ANGLES)} or as {' + '.join(SLOPE_ROLL_PITCH)}, not both")
+    if old or new:
+        ranges = _switch_slope(ranges, "roll_pitch" if old else "angles")
     for name, value in cond.items():
         if name not in CONDITIONS:
             raise ConfigError(f"envelope {source}: unknown condition {name!r}; known: {', '.join(CONDITIONS)}")
         ranges[name] = _parse_range(f"conditions.{name}", value)
-    missing = [n for n in CONDITIONS if n not in ranges]
+    slope = "roll_pitch" if SLOPE_ROLL_PITCH[0] in ranges or SLOPE_ROLL_PITCH[1] in ranges else "angles"
+    if slope == "angles" and base is not None:
+        _fill_angles(ranges)
+    missing = [n for n in drawn_names(slope) if n not in ranges]
     if missing:
         raise ConfigError(f"envelope {source}: missing condition(s) {', '.join(missing)}")
     run = data.get("run", {})
@@ -246,7 +352,7 @@ def _parse(data: dict[str, Any], source: str, base: Envelope | None) -> Envelope
     fp = prov.get("code_fingerprint") if isinstance(prov, dict) else None
     if fp is not None and not isinstance(fp, str):
         raise ConfigError(f"envelope {source}: provenance.code_fingerprint: expected a string")
-    return Envelope(tuple((n, *ranges[n]) for n in CONDITIONS), float(max_sim_s), source, fp, vehicle)
+    return Envelope(tuple((n, *ranges[n]) for n in drawn_names(slope)), float(max_sim_s), source, fp, vehicle)
 
 
 def _parse_range(key: str, value: Any) -> tuple[float, float]:
@@ -265,11 +371,27 @@ def _parse_range(key: str, value: Any) -> tuple[float, float]:
 @functools.lru_cache(maxsize=1)
 def default_envelope() -> Envelope:
     """The shipped defaults (``harness/campaign/envelope.toml``)."""
-    return _parse(_loads(_default_text(), "<shipped default>"), "<default>", None)
+    return _parse(_loads(_shipped_text(), "<shipped default>"), "<default>", None)
+
+
+def shipped_envelope(name: str) -> Envelope:
+    """A shipped envelope by name (:data:`SHIPPED_ENVELOPES`: ``default``, ``stress``).
+
+    Raises
+    ------
+    ConfigError
+        Unknown name.
+    """
+    if name not in SHIPPED_ENVELOPES:
+        raise ConfigError(f"envelope {name!r}: no such shipped envelope; known: {', '.join(SHIPPED_ENVELOPES)}")
+    if name == "default":
+        return default_envelope()
+    return _parse(_loads(_shipped_text(SHIPPED_ENVELOPES[name]), f"<shipped {name}>"), name, default_envelope())
 
 
 def load_envelope(path: str | Path | None) -> Envelope:
-    """Envelope file at ``path`` over the defaults, or the defaults for None.
+    """Envelope file at ``path`` over the defaults, a shipped envelope's name (``"stress"``; a
+    name is a string without a path separator or a ``.toml`` suffix), or the defaults for None.
 
     Raises
     ------
@@ -278,6 +400,8 @@ def load_envelope(path: str | Path | None) -> Envelope:
     """
     if path is None:
         return default_envelope()
+    if isinstance(path, str) and path in SHIPPED_ENVELOPES:
+        return shipped_envelope(path)
     p = Path(path)
     try:
         text = p.read_text()
@@ -332,7 +456,13 @@ def sample_conditions(seed: int, index: int, envelope: Envelope) -> Conditions:
     vals: dict[str, Any] = {}
     for name, lo, hi in envelope.ranges:
         vals[name] = lo if lo == hi else float(_stream(seed, index, name).uniform(lo, hi))
-    return Conditions(**vals, sim_seed=sim_seed_for(seed, index))
+    if envelope.slope == "angles":
+        vals["slope_roll_deg"], vals["slope_pitch_deg"] = roll_pitch_from_inclination(
+            vals["slope_inclination_deg"], vals["slope_azimuth_deg"])
+    else:
+        vals["slope_inclination_deg"], vals["slope_azimuth_deg"] = inclination_from_roll_pitch(
+            vals["slope_roll_deg"], vals["slope_pitch_deg"])
+    return Conditions(**{n: vals[n] for n in CONDITIONS}, sim_seed=sim_seed_for(seed, index))
 
 
 def code_fingerprint() -> str:

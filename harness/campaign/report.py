@@ -23,7 +23,7 @@ from harness.campaign.success import DEFAULT_CRITERIA, RUN_FAILURES, Failure, Su
 
 ID_COLUMNS = ("campaign_seed", "index", "variant", "rc", "sim_seed", "status", "success", "failures",
               "severity", "reason")
-CONDITION_COLUMNS = tuple(CONDITIONS) + ("slope_inclination_deg",)
+CONDITION_COLUMNS = tuple(CONDITIONS) + ("friction_angle_deg",)
 METRIC_COLUMNS = (
     "touchdown_attitude_error_rad", "touchdown_roll_error_rad", "touchdown_pitch_error_rad",
     "normal_speed_mps", "tangential_speed_mps", "slid_m", "leg_spread_m", "landing_point_error_m",
@@ -133,6 +133,7 @@ def worst_runs(rows: Sequence[Mapping[str, Any]], k: int = 10) -> list[dict[str,
     """The ``k`` runs with the highest severity (ties: lowest index first)."""
     ranked = sorted(rows, key=lambda r: (-_f(r.get("severity")), r.get("index", 0), str(r.get("variant"))))
     keep = ("index", "variant", "severity", "failures", "reason", "slope_roll_deg", "slope_pitch_deg",
+            "slope_inclination_deg", "slope_azimuth_deg", "friction_mu", "telemetry_latency_ms",
             "mass_factor", "thrust_coeff_factor", "com_offset_m", "wind_speed_m_s", "latency_ms",
             "start_height_m", "yaw_misalignment_deg", "touchdown_attitude_error_rad", "normal_speed_mps",
             "tangential_speed_mps", "slid_m", "replay")

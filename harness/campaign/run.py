@@ -6,8 +6,9 @@ one), with the wall-clock timeout around the landing.
 
 How the conditions enter the simulation (:meth:`LandingSpec.build_sim`):
 
-* slope roll/pitch -> the SITL world *and* the companion's ``[slope]`` config (the companion is
-  told the slope, as in the paper);
+* slope (inclination + fall-line azimuth, as the equivalent roll/pitch) -> the SITL world *and*
+  the companion's ``[slope]`` config (the companion is told the slope, as in the paper);
+* friction coefficient -> the plant's foot-surface contact model (``PlantConfig.friction_mu``);
 * mass / inertia / thrust-coefficient factors and the CoM offset -> the plant's *true*
   :class:`sitl.vehicle.VehicleParams`; the companion and PX4's allocator keep the nominal one;
 * wind speed/direction (horizontal, steady) and gust std -> the plant's disturbances;
@@ -116,7 +117,8 @@ class LandingSpec:
         w = math.radians(c.wind_dir_deg)
         return PlantConfig(
             nominal=nominal, true=self.true_vehicle(nominal),
-            slope_roll_deg=c.slope_roll_deg, slope_pitch_deg=c.slope_pitch_deg, start="hover",
+            slope_roll_deg=c.slope_roll_deg, slope_pitch_deg=c.slope_pitch_deg, friction_mu=c.friction_mu,
+            start="hover",
             start_height_m=c.start_height_m, start_yaw_rad=math.radians(c.yaw_misalignment_deg),
             wind_ned_m_s=(c.wind_speed_m_s * math.cos(w), c.wind_speed_m_s * math.sin(w), 0.0),
             gust_std_m_s=c.gust_std_m_s, xi_force_std_n=base.xi_force_std_n * s,
@@ -386,7 +388,7 @@ def base_row(task: RunTask) -> dict[str, Any]:
     row: dict[str, Any] = {"campaign_seed": spec.campaign_seed, "index": spec.index,
                            "variant": task.variant, "rc": spec.rc}
     row.update(spec.conditions.as_dict())
-    row["slope_inclination_deg"] = spec.conditions.slope_inclination_deg
+    row["friction_angle_deg"] = spec.conditions.friction_angle_deg
     return row
 
 

@@ -157,11 +157,14 @@ def test_percentiles_ignore_missing_values():
 def test_default_envelope_is_the_issue_envelope():
     env = default_envelope()
     r = env.range_of
-    assert r("slope_roll_deg") == r("slope_pitch_deg") == (0.0, 30.0)
+    assert env.slope == "angles"
+    assert r("slope_inclination_deg") == (0.0, 25.0) and r("slope_azimuth_deg") == (0.0, 360.0)
+    assert r("friction_mu") == (0.5, 0.9)
     assert r("mass_factor") == (0.8, 1.2) and r("inertia_x_factor") == (0.8, 1.2)
     assert r("thrust_coeff_factor") == (0.85, 1.15)
     assert r("com_offset_m") == (0.0, 0.01)
-    assert r("wind_speed_m_s") == (0.0, 3.0) and r("latency_ms") == (0.0, 30.0)
+    assert r("wind_speed_m_s") == (0.0, 3.0) and r("latency_ms") == (0.0, 40.0)
+    assert r("telemetry_latency_ms") == (0.0, 20.0)
     assert r("start_height_m") == (0.7, 1.5)
     assert r("gust_std_m_s")[1] > 0 and r("noise_scale")[1] > 0 and r("yaw_misalignment_deg")[1] > 0
     again = parse_envelope(env.to_toml())
@@ -174,7 +177,7 @@ def test_envelope_errors_name_the_key(tmp_path):
     with pytest.raises(ConfigError, match=r"conditions.mass_factor.*low must be <= high"):
         parse_envelope("[conditions]\nmass_factor = [1.2, 0.8]\n")
     with pytest.raises(ConfigError, match=r"slope_roll_deg.*allowed range"):
-        parse_envelope("[conditions]\nslope_roll_deg = [0, 40]\n")
+        parse_envelope("[conditions]\nslope_roll_deg = [0, 50]\n")
     with pytest.raises(ConfigError, match="expected a number"):
         parse_envelope("[conditions]\nlatency_ms = 'fast'\n")
     with pytest.raises(ConfigError, match="not found"):
@@ -198,8 +201,7 @@ def test_sampling_is_deterministic_within_the_envelope_and_per_condition():
     a, b = sample_conditions(7, 3, env), sample_conditions(7, 3, env)
     assert a == b
     assert sample_conditions(7, 4, env) != a and sample_conditions(8, 3, env) != a
-    for name in CONDITIONS:
-        lo, hi = env.range_of(name)
+    for name, lo, hi in env.ranges:
         assert lo <= getattr(a, name) <= hi
     # fixing one condition (a sweep arm) leaves every other draw as it was: common random numbers
     fixed = sample_conditions(7, 3, env.with_fixed("latency_ms", 30.0))
