@@ -17,7 +17,9 @@ from harness.campaign.stats import (
     failure_drivers,
     paired_comparison,
     percentiles,
+    success_grid,
     wilson_interval,
+    wilson_lower_bound,
 )
 from harness.campaign.success import DEFAULT_CRITERIA, RUN_FAILURES, Failure, SuccessCriteria
 
@@ -111,14 +113,100 @@ def metric_percentiles(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str,
     return out
 
 
+GO_AROUNDS_KEY = "go_arounds"   # row metric: go-arounds flown before the final touchdown (absent: none)
+
+
+def go_arounds_of(row: Mapping[str, Any]) -> int:
+    """The run's go-around count (the mission's ``go_arounds`` metric; 0 when it has none)."""
+    v = row.get(GO_AROUNDS_KEY)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        return 0
+    return int(v)
+
+
+def first_attempt_success(row: Mapping[str, Any]) -> bool:
+    """A success without a go-around: the first approach landed (same success definition)."""
+    return bool(row.get("success")) and go_arounds_of(row) == 0
+
+
 def rate_block(rows: Sequence[Mapping[str, Any]], confidence: float) -> dict[str, Any]:
+    """Success rate, its intervals and one-sided Wilson lower bound; first-attempt success likewise."""
     n = len(rows)
     k = sum(1 for r in rows if r.get("success"))
     lo, hi = wilson_interval(k, n, confidence)
     cp = clopper_pearson_interval(k, n, confidence)
+    k1 = sum(1 for r in rows if first_attempt_success(r))
+    lo1, hi1 = wilson_interval(k1, n, confidence)
     return {"runs": n, "successes": k, "success_rate": k / n if n else math.nan,
             "success_ci_low": lo, "success_ci_high": hi, "ci_method": "wilson", "confidence": confidence,
-            "clopper_pearson_low": cp[0], "clopper_pearson_high": cp[1]}
+            "clopper_pearson_low": cp[0], "clopper_pearson_high": cp[1],
+            # one-sided: the rate is at least this with probability `confidence`
+            "success_wilson_lower_bound": wilson_lower_bound(k, n, confidence),
+            "first_attempt_successes": k1, "first_attempt_success_rate": k1 / n if n else math.nan,
+            "first_attempt_ci_low": lo1, "first_attempt_ci_high": hi1,
+            "first_attempt_wilson_lower_bound": wilson_lower_bound(k1, n, confidence),
+            "runs_with_go_around": sum(1 for r in rows if go_arounds_of(r) > 0),
+            "go_arounds_total": sum(go_arounds_of(r) for r in rows)}
+
+
+# the edge report: (x condition, x bin width, y condition, y bin width), in the condition's units
+EDGE_MAPS = (("slope_inclination_deg", 5.0, "latency_ms", 10.0),
+             ("slope_inclination_deg", 5.0, "friction_mu", 0.1))
+
+
+def _axis_edges(lo: float, hi: float, step: float) -> list[float]:
+    n = max(1, math.ceil((hi - lo) / step - 1e-9))
+    return [lo + step * i for i in range(n + 1)]
+
+
+def _axis_range(rows: Sequence[Mapping[str, Any]], envelope: Envelope, name: str) -> tuple[float, float] | None:
+    """The envelope's range of ``name`` (a drawn condition), or the rows' [0, max] for a derived one
+    (the inclination of a roll/pitch envelope); None when it does not vary."""
+    drawn = {n: (lo, hi) for n, lo, hi in envelope.ranges}
+    if name in drawn:
+        lo, hi = drawn[name]
+    else:
+        vals = [float(r[name]) for r in rows if isinstance(r.get(name), (int, float)) and math.isfinite(r[name])]
+        if not vals:
+            return None
+        lo, hi = 0.0, max(vals)
+    return (lo, hi) if hi > lo else None
+
+
+def edge_maps(rows: Sequence[Mapping[str, Any]], envelope: Envelope,
+              maps: Sequence[tuple[str, float, str, float]] = EDGE_MAPS) -> list[dict[str, Any]]:
+    """Success grids (:func:`~harness.campaign.stats.success_grid`) over each pair of ``maps`` that
+    the envelope varies, with ``"friction_angle_deg"``: [atan(mu low), atan(mu high)] in degrees,
+    the inclinations beyond which the feet cannot hold (the physical limit drawn on the map)."""
+    mu = _axis_range(rows, envelope, "friction_mu") or (envelope.range_of("friction_mu") if any(
+        n == "friction_mu" for n, _, _ in envelope.ranges) else (0.6, 0.6))
+    out = []
+    for xk, xs, yk, ys in maps:
+        xr, yr = _axis_range(rows, envelope, xk), _axis_range(rows, envelope, yk)
+        if xr is None or yr is None:
+            continue
+        g = success_grid(rows, xk, _axis_edges(*xr, xs), yk, _axis_edges(*yr, ys))
+        g["friction_angle_deg"] = [math.degrees(math.atan(m)) for m in mu]
+        out.append(g)
+    return out
+
+
+def read_csv(path: str | Path) -> list[dict[str, Any]]:
+    """Rows of a campaign's ``runs.csv`` (as :func:`write_csv` wrote them): numbers back to int /
+    float, ``True``/``False`` to bool, empty cells to None, the rest kept as text."""
+    def value(text: str) -> Any:
+        if text == "":
+            return None
+        if text in ("True", "False"):
+            return text == "True"
+        for conv in (int, float):
+            try:
+                return conv(text)
+            except ValueError:
+                pass
+        return text
+    with open(path, newline="") as fh:
+        return [{k: value(v) for k, v in r.items()} for r in csv.DictReader(fh)]
 
 
 def failure_counts(rows: Sequence[Mapping[str, Any]]) -> dict[str, int]:
@@ -164,6 +252,7 @@ def summarize(rows: Sequence[Mapping[str, Any]], envelope: Envelope, *, confiden
     out["edge"] = edge_analysis(rows, envelope.ranges, confidence=confidence)
     out["failure_drivers"] = failure_drivers(out["edge"])
     out["worst"] = worst_runs(rows, worst)
+    out["edge_maps"] = edge_maps(rows, envelope)
     if variants:
         by_var: dict[str, dict[int, Mapping[str, Any]]] = {lab: {} for lab, _ in variants}
         for r in rows:
@@ -207,6 +296,13 @@ def summary_markdown(s: Mapping[str, Any]) -> str:
                  f"[{_fmt(s.get('success_ci_low'), pct, 4)}, {_fmt(s.get('success_ci_high'), pct, 4)}] % (Wilson); "
                  f"Clopper-Pearson [{_fmt(s.get('clopper_pearson_low'), pct, 4)}, "
                  f"{_fmt(s.get('clopper_pearson_high'), pct, 4)}] %")
+    if s.get("success_wilson_lower_bound") is not None:
+        lines.append(f"- success rate at least {_fmt(s.get('success_wilson_lower_bound'), pct, 4)} % "
+                     f"(one-sided {int(100 * s.get('confidence', 0.95))} % Wilson lower bound)")
+        lines.append(f"- first-attempt success (no go-around): {_fmt(s.get('first_attempt_success_rate'), pct, 4)} % "
+                     f"({s.get('first_attempt_successes')}/{s.get('runs')}), lower bound "
+                     f"{_fmt(s.get('first_attempt_wilson_lower_bound'), pct, 4)} %; runs with a go-around: "
+                     f"{s.get('runs_with_go_around')} ({s.get('go_arounds_total')} go-arounds)")
     lines.append(f"- run status: " + ", ".join(f"{k} {v}" for k, v in s.get("status_counts", {}).items()))
     lines.append(f"- failures (a run can have several): " + (", ".join(
         f"{k} {v}" for k, v in s.get("failure_counts", {}).items()) or "none"))
@@ -250,6 +346,16 @@ def summary_markdown(s: Mapping[str, Any]) -> str:
         lines.append(f"| {e['condition']} | [{_fmt(wb[0])}, {_fmt(wb[1])}] | " + " / ".join(
             _fmt(b["success_rate"], pct, 3) for b in e["bins"]) +
             f" | {_fmt(e['failure_median'])} / {_fmt(e['all_median'])} |")
+    for g in s.get("edge_maps", []):
+        fa = g.get("friction_angle_deg") or []
+        lines += ["", f"## Edge map: success over {g['x']} (rows) x {g['y']} (columns)"
+                  + (f"; friction angle atan(mu) {_fmt(min(fa))}-{_fmt(max(fa))}°" if fa else ""), "",
+                  f"| {g['x']} \\ {g['y']} | " + " | ".join(
+                      f"{_fmt(a)}-{_fmt(b)}" for a, b in zip(g["y_edges"], g["y_edges"][1:])) + " |",
+                  "|---|" + "---|" * (len(g["y_edges"]) - 1)]
+        for i, (a, b) in enumerate(zip(g["x_edges"], g["x_edges"][1:])):
+            lines.append(f"| {_fmt(a)}-{_fmt(b)} | " + " | ".join(
+                f"{k}/{n}" if n else "—" for k, n in zip(g["successes"][i], g["n"][i])) + " |")
     lines += ["", "## Metrics (p50 / p95 / p99 / max over the runs that have them)", "",
               "| metric | n | p50 | p95 | p99 | max |", "|---|---|---|---|---|---|"]
     for name, p in s.get("metrics", {}).items():
@@ -375,6 +481,10 @@ def write_plots(rows: Sequence[Mapping[str, Any]], out_dir: str | Path, summary:
         fig.suptitle("success rate per quarter of each condition's range (95 % Wilson CI)", fontsize=9)
         save(fig, "success_by_condition.png")
 
+    maps = summary.get("edge_maps", [])
+    if maps:
+        save(edge_map_figure(rows, maps), "edge_maps.png")
+
     if summary.get("variants"):
         vs = summary["variants"]
         fig, ax = plt.subplots(figsize=(max(5, 1.2 * len(vs)), 4))
@@ -389,3 +499,58 @@ def write_plots(rows: Sequence[Mapping[str, Any]], out_dir: str | Path, summary:
         ax.set_ylim(0, 1.05)
         save(fig, "sweep.png")
     return written
+
+
+AXIS_LABELS = {"slope_inclination_deg": "slope inclination (deg)", "latency_ms": "latency companion -> PX4 (ms)",
+               "friction_mu": "foot friction coefficient mu"}
+
+
+def edge_map_figure(rows: Sequence[Mapping[str, Any]], maps: Sequence[Mapping[str, Any]]):
+    """The edge report (matplotlib figure): per map, the success rate per cell (colour, ``k/n``
+    written in it), every run as a dot (green success, red cross failure), and the friction angle
+    atan(mu): the curve inclination = atan(mu) on an inclination x friction map, the lines at the
+    envelope's lowest (and highest) mu on the others. Beyond it a resting vehicle slides whatever the controller does."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, axes = plt.subplots(1, len(maps), figsize=(6.4 * len(maps), 5.4), squeeze=False)
+    for ax, g in zip(axes.ravel(), maps):
+        xe, ye = np.asarray(g["x_edges"]), np.asarray(g["y_edges"])
+        rate = np.asarray(g["success_rate"], dtype=float)
+        mesh = ax.pcolormesh(xe, ye, np.ma.masked_invalid(rate).T, cmap="RdYlGn", vmin=0.0, vmax=1.0,
+                             alpha=0.75, shading="flat")
+        for i in range(len(xe) - 1):
+            for j in range(len(ye) - 1):
+                n = g["n"][i][j]
+                if n:
+                    ax.text(0.5 * (xe[i] + xe[i + 1]), 0.5 * (ye[j] + ye[j + 1]), f"{g['successes'][i][j]}/{n}",
+                            ha="center", va="center", fontsize=8, color="k")
+        x = np.array([_num(r.get(g["x"])) for r in rows])
+        y = np.array([_num(r.get(g["y"])) for r in rows])
+        ok = np.array([bool(r.get("success")) for r in rows], dtype=bool)
+        ax.scatter(x[ok], y[ok], s=10, c="darkgreen", marker="o", label="success", zorder=3)
+        ax.scatter(x[~ok], y[~ok], s=14, c="darkred", marker="x", label="failure", zorder=3)
+        fa = g.get("friction_angle_deg") or []
+        if g["y"] == "friction_mu" and g["x"] == "slope_inclination_deg":
+            mu = np.linspace(ye[0], ye[-1], 100)
+            ax.plot(np.degrees(np.arctan(mu)), mu, "k--", lw=2, label="friction angle atan(mu)")
+        elif g["x"] == "slope_inclination_deg" and fa:
+            lo, hi = min(fa), max(fa)
+            ax.axvline(lo, color="k", ls="--", lw=2, label=f"friction angle at the lowest mu ({lo:.1f}°)")
+            if hi > lo and hi < xe[-1]:
+                ax.axvline(hi, color="k", ls=":", lw=2, label=f"... at the highest mu ({hi:.1f}°)")
+        ax.set_xlim(xe[0], xe[-1])
+        ax.set_ylim(ye[0], ye[-1])
+        ax.set_xlabel(AXIS_LABELS.get(g["x"], g["x"]))
+        ax.set_ylabel(AXIS_LABELS.get(g["y"], g["y"]))
+        ax.set_title(f"success over {g['x']} x {g['y']}", fontsize=9)
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=3, frameon=False)
+        fig.colorbar(mesh, ax=ax, label="success rate per cell")
+    fig.suptitle(f"edge report: {len(rows)} landings (cells: successes/runs)", fontsize=10)
+    return fig
+
+
+def _num(v: Any) -> float:
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else math.nan

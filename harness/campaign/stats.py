@@ -45,6 +45,72 @@ def wilson_interval(k: int, n: int, confidence: float = 0.95) -> tuple[float, fl
     return (0.0 if k == 0 else max(0.0, lo)), (1.0 if k == n else min(1.0, hi))
 
 
+def wilson_lower_bound(k: int, n: int, confidence: float = 0.95) -> float:
+    """One-sided Wilson score lower bound: the true rate is at least this with probability
+    ``confidence`` (the lower end of the two-sided interval at ``2 confidence - 1``, i.e. ``z =
+    Phi^-1(confidence)``, 1.645 at 95 %); 0 for ``n = 0``. The issue's target reads "Wilson lower
+    bound >= 99 %" on this figure.
+
+    Raises
+    ------
+    ValueError
+        As :func:`wilson_interval`; ``confidence`` must be in (0.5, 1).
+    """
+    if not (0.5 < confidence < 1.0):
+        raise ValueError(f"confidence: expected in (0.5, 1), got {confidence!r}")
+    return wilson_interval(k, n, 2.0 * confidence - 1.0)[0]
+
+
+def success_grid(rows: Sequence[Mapping[str, Any]], x_key: str, x_edges: Sequence[float],
+                 y_key: str, y_edges: Sequence[float]) -> dict[str, Any]:
+    """Success counts of ``rows`` over a 2-D grid of two conditions (an edge map).
+
+    Cell ``[i][j]`` holds the rows with ``x_edges[i] <= row[x_key] < x_edges[i + 1]`` and the same
+    for y along ``j`` (the last cell of each axis includes its upper edge); rows outside the grid,
+    or without both values, are left out.
+
+    Returns
+    -------
+    dict
+        ``{"x": x_key, "y": y_key, "x_edges", "y_edges", "n": [[..]], "successes": [[..]],
+        "success_rate": [[..]] (NaN in empty cells), "runs_outside": int}``; the lists are indexed
+        ``[x bin][y bin]``.
+
+    Raises
+    ------
+    ValueError
+        Fewer than 2 edges on an axis, or edges not strictly increasing.
+    """
+    xe, ye = np.asarray(x_edges, dtype=float), np.asarray(y_edges, dtype=float)
+    for key, e in ((x_key, xe), (y_key, ye)):
+        if e.ndim != 1 or e.size < 2 or not np.all(np.diff(e) > 0):
+            raise ValueError(f"edges of {key}: expected >= 2 strictly increasing values, got {e.tolist()}")
+    nx, ny = xe.size - 1, ye.size - 1
+    n = np.zeros((nx, ny), dtype=int)
+    k = np.zeros((nx, ny), dtype=int)
+    outside = 0
+
+    def cell(e: np.ndarray, v: float) -> int:
+        if not (e[0] <= v <= e[-1]):
+            return -1
+        return min(int(np.searchsorted(e, v, side="right")) - 1, e.size - 2)
+
+    for r in rows:
+        x, y = r.get(x_key), r.get(y_key)
+        if not (_is_num(x) and _is_num(y)) or not (math.isfinite(x) and math.isfinite(y)):
+            outside += 1
+            continue
+        i, j = cell(xe, float(x)), cell(ye, float(y))
+        if i < 0 or j < 0:
+            outside += 1
+            continue
+        n[i, j] += 1
+        k[i, j] += bool(r.get("success"))
+    rate = np.where(n > 0, k / np.maximum(n, 1), math.nan)
+    return {"x": x_key, "y": y_key, "x_edges": xe.tolist(), "y_edges": ye.tolist(), "n": n.tolist(),
+            "successes": k.tolist(), "success_rate": rate.tolist(), "runs_outside": outside}
+
+
 def clopper_pearson_interval(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
     """Clopper-Pearson ("exact") interval: Beta quantiles, ``(0, 1)`` for ``n = 0``.
 
@@ -137,7 +203,9 @@ def edge_analysis(rows: Sequence[Mapping[str, Any]], ranges: Sequence[tuple[str,
         if lo == hi:
             continue
         edges = np.linspace(lo, hi, bins + 1)
-        vals = np.array([float(r.get(name, math.nan)) for r in rows])
+        vals = np.array([float(v) if _is_num(v := r.get(name)) else math.nan for r in rows])
+        if rows and not np.isfinite(vals).any():
+            continue   # a column the rows do not have (e.g. an older campaign's CSV)
         ok = np.array([bool(r.get("success")) for r in rows])
         b_out = []
         for j in range(bins):
