@@ -89,10 +89,12 @@ def test_campaign_flies_the_envelopes_vehicle_and_draws_the_telemetry_latency(tm
     assert cfg.controller.vehicle.mass_kg == 1.0 and cfg.gear.layout == "x"
     # the other draws are those of the default envelope (common random numbers)
     base = sample_conditions(3, 1, default_envelope())
-    assert dataclasses.replace(c, telemetry_latency_ms=0.0) == base
+    assert dataclasses.replace(c, telemetry_latency_ms=base.telemetry_latency_ms) == base
 
 
-def test_default_envelope_keeps_telemetry_latency_at_zero():
-    assert default_envelope().range_of("telemetry_latency_ms") == (0.0, 0.0)
+def test_default_envelope_draws_telemetry_latency_up_to_20_ms():
+    # issue 17: 0-20 ms PX4 -> companion in the default envelope (it was fixed at 0)
+    assert default_envelope().range_of("telemetry_latency_ms") == (0.0, 20.0)
     _over, spec = demo_options_for(1, 0)
-    assert spec.build_sim().cfg.telemetry_latency_ms == 0.0 and spec.vehicle is None
+    assert 0.0 <= spec.conditions.telemetry_latency_ms <= 20.0 and spec.vehicle is None
+    assert spec.build_sim().cfg.telemetry_latency_ms == spec.conditions.telemetry_latency_ms
