@@ -406,7 +406,8 @@ def load_envelope(path: str | Path | None) -> Envelope:
     try:
         text = p.read_text()
     except FileNotFoundError:
-        raise ConfigError(f"envelope file {p} not found") from None
+        hint = "" if is_path_spec(str(path)) else f" (shipped envelopes by name: {', '.join(SHIPPED_ENVELOPES)})"
+        raise ConfigError(f"envelope file {p} not found{hint}") from None
     except UnicodeDecodeError:
         raise ConfigError(f"envelope file {p}: not UTF-8 text") from None
     env = _parse(_loads(text, str(p)), str(p), default_envelope())

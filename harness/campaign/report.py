@@ -365,7 +365,8 @@ def summary_markdown(s: Mapping[str, Any]) -> str:
         lines.append(f"- run {w['index']}{' [' + w['variant'] + ']' if w.get('variant') else ''}: severity "
                      f"{_fmt(w['severity'])}, failures `{w['failures'] or '-'}`"
                      f"{' (' + w['reason'] + ')' if w.get('reason') else ''}; slope {_fmt(w['slope_roll_deg'])}°/"
-                     f"{_fmt(w['slope_pitch_deg'])}°, mass x{_fmt(w['mass_factor'])}, wind "
+                     f"{_fmt(w['slope_pitch_deg'])}° roll/pitch ({_fmt(w.get('slope_inclination_deg'))}° towards "
+                     f"{_fmt(w.get('slope_azimuth_deg'))}°), mu {_fmt(w.get('friction_mu'))}, mass x{_fmt(w['mass_factor'])}, wind "
                      f"{_fmt(w['wind_speed_m_s'])} m/s, latency {_fmt(w['latency_ms'])} ms")
         lines.append(f"  `{w.get('replay')}`")
     return "\n".join(lines) + "\n"
