@@ -28,6 +28,20 @@ def build_parser() -> argparse.ArgumentParser:
     g = ap.add_argument_group("scenario")
     g.add_argument("--slope-roll-deg", type=float, default=0.0, help="slope roll angle (deg)")
     g.add_argument("--slope-pitch-deg", type=float, default=0.0, help="slope pitch angle (deg)")
+    g.add_argument("--relief", choices=("none", "step", "ridge", "bump"), default="none",
+                   help="non-planar patch (issue 18: surfaces to refuse), see sitl.world")
+    g.add_argument("--relief-height", type=float, default=0.0, metavar="M",
+                   help="step / ridge / bump height above the plane (m)")
+    g.add_argument("--relief-offset", type=float, default=0.0, metavar="M",
+                   help="edge / ridge line / bump centre from the landing point along the azimuth (m)")
+    g.add_argument("--relief-azimuth-deg", type=float, default=90.0,
+                   help="direction across the edge / ridge, deg from north towards east")
+    g.add_argument("--relief-width", type=float, default=0.3, metavar="M",
+                   help="ridge half-width / bump radius (m)")
+    g.add_argument("--roughness", type=float, default=0.0, metavar="M",
+                   help="sinusoidal roughness amplitude on the patch (m)")
+    g.add_argument("--roughness-wavelength", type=float, default=0.2, metavar="M",
+                   help="roughness wavelength (m)")
     g.add_argument("--height", type=float, default=1.0,
                    help="start height of the CoM above the surface for --start hover (m)")
     g.add_argument("--start", choices=("ground", "hover", "slope"), default="hover",
@@ -129,6 +143,10 @@ def _make_sim(args):
     nominal = vfile.vehicle if vfile is not None else paper_vehicle()
     pc = PlantConfig(nominal=nominal, true=mismatch_paper(nominal) if args.mismatch == "paper" else None,
                      slope_roll_deg=args.slope_roll_deg, slope_pitch_deg=args.slope_pitch_deg,
+                     relief_kind=args.relief, relief_height_m=args.relief_height,
+                     relief_offset_m=args.relief_offset, relief_azimuth_deg=args.relief_azimuth_deg,
+                     relief_width_m=args.relief_width, roughness_amplitude_m=args.roughness,
+                     roughness_wavelength_m=args.roughness_wavelength,
                      start=args.start, start_height_m=args.height,
                      wind_ned_m_s=(args.wind, args.wind_east, 0.0), gust_std_m_s=args.gust)
     overrides = dict(vfile.px4_params) if vfile is not None else {}

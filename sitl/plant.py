@@ -101,6 +101,14 @@ class PlantConfig:
     landing_point_ne_m: tuple[float, float] = (0.0, 0.0)  # m, patch centre (north, east)
     patch_size_m: tuple[float, float] = (4.0, 4.0)  # m, patch extent (north, east)
     patch_down_offset_m: float = -0.5  # m, down coordinate of the plane at the landing point
+    # relief on the patch (issue 18), see sitl.world: a test scenario, not a measured surface
+    relief_kind: str = "none"  # "none" | "step" | "ridge" | "bump"
+    relief_height_m: float = 0.0  # m, step / ridge / bump height above the plane
+    relief_offset_m: float = 0.0  # m, edge / ridge line / bump centre from the landing point along the azimuth
+    relief_azimuth_deg: float = 90.0  # deg, from north towards east, across the edge / ridge
+    relief_width_m: float = 0.3  # m, ridge half-width / bump radius
+    roughness_amplitude_m: float = 0.0  # m, sinusoidal roughness amplitude on the patch
+    roughness_wavelength_m: float = 0.2  # m, its wavelength
     start: str = "hover"  # "hover" | "ground" | "slope"
     start_height_m: float = 1.0  # m, CoM height above the surface below (start "hover")
     start_yaw_rad: float = 0.0  # rad
@@ -143,7 +151,9 @@ class PlantConfig:
 
     def make_world(self) -> SlopeWorld:
         return SlopeWorld(self.slope_roll_deg, self.slope_pitch_deg, self.landing_point_ne_m,
-                          self.patch_size_m, self.patch_down_offset_m)
+                          self.patch_size_m, self.patch_down_offset_m, self.relief_kind,
+                          self.relief_height_m, self.relief_offset_m, self.relief_azimuth_deg,
+                          self.relief_width_m, self.roughness_amplitude_m, self.roughness_wavelength_m)
 
     def disturbance_config(self) -> DisturbanceConfig:
         on = self.disturbances
@@ -241,6 +251,9 @@ class Plant:
         self._gn, self._ge = w.plane_gradient
         self._gnorm = math.hypot(self._gn, self._ge)
         self._pn_up = w.plane_normal_ned
+        self._relief = w.has_relief  # non-planar patch: the generic (slow) surface queries
+        self._relief_top = (w.patch_down_offset_m - self._gnorm * math.hypot(self._hn, self._he)
+                            - abs(w.relief_height_m) - w.roughness_amplitude_m - self._gnorm * self._reach)
         self._cos_tip = math.cos(math.radians(cfg.tip_angle_deg))
         cp = cfg.contact_params()
         self._cp = (cp.stiffness_n_m, cp.damping_n_s_m, cp.tangential_stiffness_n_m,
@@ -325,8 +338,9 @@ class Plant:
             nvec = (0.0, 0.0, -1.0)
             s = (north, east, 0.0)
         else:
-            nvec = w.plane_normal_ned
-            s = (north, east, w.plane_down(north, east))
+            nvec = tuple(float(v) for v in w.surface_normal(north, east)) if w.has_relief \
+                else w.plane_normal_ned
+            s = (north, east, w.patch_down(north, east))
         roll, pitch, yaw = aligned_euler_from_normal(nvec, yaw_rad)
         q = quat_from_euler(roll, pitch, yaw)
         foot_drop = max(p[2] for p in self._points[:4])  # lowest foot below the CoM along body z
@@ -485,7 +499,10 @@ class Plant:
         reach = self._reach
         on_plane = False
         bn, be = self._bp_n, self._bp_e
-        if -bn <= dn <= bn and -be <= de <= be:
+        if self._relief:
+            sd, _nn, _ne, _nd, on_plane = self.world.surface_at(pn, pe)
+            top = min(0.0, self._relief_top)
+        elif -bn <= dn <= bn and -be <= de <= be:
             plane = self._d0 + self._gn * dn + self._ge * de
             top = plane - self._gnorm * reach
             if top > 0.0:
@@ -558,6 +575,8 @@ class Plant:
 
     def _surface_at(self, north: float, east: float) -> tuple[float, float, float, float, bool]:
         """(surface down, nN, nE, nD, on_plane) at a horizontal position."""
+        if self._relief:
+            return self.world.surface_at(north, east)
         dn = north - self._n0
         de = east - self._e0
         if -self._hn <= dn <= self._hn and -self._he <= de <= self._he:
@@ -579,6 +598,7 @@ class Plant:
         first_new = -1
         n0, e0, d0, hn, he, gn, ge = self._n0, self._e0, self._d0, self._hn, self._he, self._gn, self._ge
         pnn, pne, pnd = self._pn_up
+        relief = self._relief
         for i, (bx, by, bz) in enumerate(self._points):
             od = r31 * bx + r32 * by + r33 * bz
             if pd + od < top:  # above every surface nearby
@@ -589,15 +609,19 @@ class Plant:
             on = r11 * bx + r12 * by + r13 * bz
             oe = r21 * bx + r22 * by + r23 * bz
             fpn, fpe, fpd = pn + on, pe + oe, pd + od
-            # surface under the point (inline of _surface_at)
-            dn, de = fpn - n0, fpe - e0
-            sp = d0 + gn * dn + ge * de if -hn <= dn <= hn and -he <= de <= he else 0.0
-            if sp < 0.0:  # on the plane (0.0 outside the patch: the ground)
-                nn, ne, nd = pnn, pne, pnd
+            if relief:
+                sp, nn, ne, nd, _onp = self.world.surface_at(fpn, fpe)
                 pen = -nd * (fpd - sp)
             else:
-                nn, ne, nd = 0.0, 0.0, -1.0
-                pen = fpd
+                # surface under the point (inline of _surface_at)
+                dn, de = fpn - n0, fpe - e0
+                sp = d0 + gn * dn + ge * de if -hn <= dn <= hn and -he <= de <= he else 0.0
+                if sp < 0.0:  # on the plane (0.0 outside the patch: the ground)
+                    nn, ne, nd = pnn, pne, pnd
+                    pen = -nd * (fpd - sp)
+                else:
+                    nn, ne, nd = 0.0, 0.0, -1.0
+                    pen = fpd
             if pen <= 0.0 or pen > _MAX_PENETRATION_M:
                 # not touching, or deep inside: it came in through a (non-solid) block side wall
                 if contact[i]:
@@ -637,7 +661,9 @@ class Plant:
                 _sd, nn, ne, nd, _o = self._surface_at(pn, pe)
                 self._all_legs_n = (nn, ne, nd)
             if not self._tipped:
-                if com_on_plane:
+                if relief:
+                    _sd, nn, ne, nd, _o = self.world.surface_at(pn, pe)
+                elif com_on_plane:
                     nn, ne, nd = self._pn_up
                 else:
                     nn, ne, nd = 0.0, 0.0, -1.0

@@ -19,6 +19,22 @@ landing point: inside it the surface is ``min(0, plane_down)`` (the plane, or th
 plane would dip below it, so there is never a hole); outside it the surface is the ground. The
 block's vertical side walls are not modelled as surfaces (a foot over the patch sees the plane, a
 foot beside it the ground), and the ray cast ignores them too.
+
+Relief (issue 18: surfaces the companion must refuse). Inside the patch an optional height field is
+added to the plane (``relief_kind``; heights up, i.e. subtracted from the down coordinate), with
+``s`` = horizontal distance from the landing point along the azimuth ``relief_azimuth_deg`` (from
+north towards east) minus ``relief_offset_m``:
+
+* ``"step"``: ``relief_height_m`` where ``s > 0`` (an edge across the azimuth);
+* ``"ridge"``: ``relief_height_m * max(0, 1 - |s| / relief_width_m)`` (a triangular ridge line);
+* ``"bump"``: a raised cosine ``relief_height_m * (1 + cos(pi rho / relief_width_m)) / 2`` within
+  ``rho < relief_width_m`` of the point ``relief_offset_m`` along the azimuth;
+* roughness: ``roughness_amplitude_m * sin(2 pi N / L + 1) * sin(2 pi E / L + 2)`` with
+  ``L = roughness_wavelength_m`` (deterministic, any kind).
+
+Without relief (the default) every query is the planar one, bit for bit. With relief the normal is
+the height field's (central differences, 1 mm) and the ray cast marches the field (2 cm steps, then
+bisection to 1e-6 m).
 """
 
 from __future__ import annotations
@@ -31,6 +47,9 @@ import numpy as np
 from sitl.dynamics import aligned_euler_from_normal, quat_from_euler
 
 SLOPE_LIMIT_DEG = 45.0  # deg, largest accepted |slope_roll_deg| and |slope_pitch_deg|
+RELIEF_KINDS = ("none", "step", "ridge", "bump")
+_FD_M = 1e-3  # m, central-difference half step of the relief normal
+_MARCH_M = 0.02  # m, ray-march step over relief
 
 
 @dataclass(frozen=True)
@@ -42,8 +61,33 @@ class SlopeWorld:
     landing_point_ne_m: tuple[float, float] = (0.0, 0.0)  # m, patch centre = landing point (north, east)
     patch_size_m: tuple[float, float] = (4.0, 4.0)  # m, horizontal patch extent (north, east)
     patch_down_offset_m: float = -0.5  # m, down coordinate of the plane at the landing point
+    relief_kind: str = "none"  # "none" | "step" | "ridge" | "bump", see the module docstring
+    relief_height_m: float = 0.0  # m, step / ridge / bump height above the plane (negative: a dip)
+    relief_offset_m: float = 0.0  # m, edge / ridge line / bump centre from the landing point along the azimuth
+    relief_azimuth_deg: float = 90.0  # deg, from north towards east: the direction across the edge / ridge
+    relief_width_m: float = 0.3  # m, ridge half-width / bump radius
+    roughness_amplitude_m: float = 0.0  # m, amplitude of the sinusoidal roughness on the patch
+    roughness_wavelength_m: float = 0.2  # m, its wavelength
 
     def __post_init__(self) -> None:
+        if self.relief_kind not in RELIEF_KINDS:
+            raise ValueError(f"relief_kind: expected one of {RELIEF_KINDS}, got {self.relief_kind!r}")
+        for name in ("relief_height_m", "relief_offset_m", "relief_azimuth_deg", "roughness_amplitude_m"):
+            v = float(getattr(self, name))
+            if not math.isfinite(v):
+                raise ValueError(f"{name}: expected finite, got {v!r}")
+            object.__setattr__(self, name, v)
+        for name in ("relief_width_m", "roughness_wavelength_m"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: expected finite > 0, got {v!r}")
+            object.__setattr__(self, name, v)
+        if self.roughness_amplitude_m < 0:
+            raise ValueError(f"roughness_amplitude_m: expected >= 0, got {self.roughness_amplitude_m}")
+        az = math.radians(self.relief_azimuth_deg)
+        object.__setattr__(self, "_az", (math.cos(az), math.sin(az)))
+        object.__setattr__(self, "_relief", (self.relief_kind != "none" and self.relief_height_m != 0.0)
+                           or self.roughness_amplitude_m > 0.0)
         for name in ("slope_roll_deg", "slope_pitch_deg"):
             v = float(getattr(self, name))
             if not (math.isfinite(v) and abs(v) <= SLOPE_LIMIT_DEG):
@@ -78,6 +122,11 @@ class SlopeWorld:
         return self._grad  # type: ignore[attr-defined]
 
     @property
+    def has_relief(self) -> bool:
+        """True if the patch is not one plane (a relief or roughness is configured)."""
+        return self._relief  # type: ignore[attr-defined]
+
+    @property
     def patch_half_size_m(self) -> tuple[float, float]:
         return self._half  # type: ignore[attr-defined]
 
@@ -94,6 +143,35 @@ class SlopeWorld:
         n0, e0 = self.landing_point_ne_m
         return self.patch_down_offset_m + gn * (north - n0) + ge * (east - e0)
 
+    def relief_up(self, north: float, east: float) -> float:
+        """Height of the relief above the plane at (north, east), m (0 without relief)."""
+        if not self._relief:  # type: ignore[attr-defined]
+            return 0.0
+        n0, e0 = self.landing_point_ne_m
+        dn, de = north - n0, east - e0
+        ca, sa = self._az  # type: ignore[attr-defined]
+        s = dn * ca + de * sa - self.relief_offset_m
+        h, w, kind = self.relief_height_m, self.relief_width_m, self.relief_kind
+        up = 0.0
+        if kind == "step":
+            up = h if s > 0.0 else 0.0
+        elif kind == "ridge":
+            up = h * max(0.0, 1.0 - abs(s) / w)
+        elif kind == "bump":
+            rho = math.hypot(dn - self.relief_offset_m * ca, de - self.relief_offset_m * sa)
+            up = 0.5 * h * (1.0 + math.cos(math.pi * rho / w)) if rho < w else 0.0
+        a = self.roughness_amplitude_m
+        if a > 0.0:
+            k = 2.0 * math.pi / self.roughness_wavelength_m
+            up += a * math.sin(k * north + 1.0) * math.sin(k * east + 2.0)
+        return up
+
+    def patch_down(self, north: float, east: float) -> float:
+        """Down coordinate of the patch's top (plane + relief) at (north, east), m, unbounded."""
+        if not self._relief:  # type: ignore[attr-defined]
+            return self.plane_down(north, east)
+        return self.plane_down(north, east) - self.relief_up(north, east)
+
     def in_patch(self, north: float, east: float) -> bool:
         """True if (north, east) lies within the patch's horizontal extent."""
         hn, he = self._half  # type: ignore[attr-defined]
@@ -102,26 +180,44 @@ class SlopeWorld:
 
     def on_plane(self, north: float, east: float) -> bool:
         """True if the surface at (north, east) is the inclined plane (not the ground)."""
-        return self.in_patch(north, east) and self.plane_down(north, east) < 0.0
+        return self.in_patch(north, east) and self.patch_down(north, east) < 0.0
 
     def surface_height_below(self, north: float, east: float) -> float:
         """Down coordinate of the world surface at (north, east), m (0 on the ground, < 0 on the patch)."""
         if self.in_patch(north, east):
-            return min(0.0, self.plane_down(north, east))
+            return min(0.0, self.patch_down(north, east))
         return 0.0
 
     def surface_normal(self, north: float, east: float) -> np.ndarray:
         """Upward unit normal of the world surface at (north, east), NED, shape (3,)."""
         if self.on_plane(north, east):
+            if self._relief:  # type: ignore[attr-defined]
+                return np.array(self._relief_normal(north, east))
             return np.array(self._n)  # type: ignore[attr-defined]
         return np.array([0.0, 0.0, -1.0])
+
+    def _relief_normal(self, north: float, east: float) -> tuple[float, float, float]:
+        f, h = self.patch_down, _FD_M
+        gn = (f(north + h, east) - f(north - h, east)) / (2.0 * h)
+        ge = (f(north, east + h) - f(north, east - h)) / (2.0 * h)
+        k = 1.0 / math.sqrt(1.0 + gn * gn + ge * ge)
+        return (gn * k, ge * k, -k)
+
+    def surface_at(self, north: float, east: float) -> tuple[float, float, float, float, bool]:
+        """``(surface down, nN, nE, nD, on_patch)`` at (north, east): the generic (relief) query."""
+        if self.in_patch(north, east):
+            sd = self.patch_down(north, east)
+            if sd < 0.0:
+                nn, ne, nd = self._relief_normal(north, east) if self._relief else self._n  # type: ignore
+                return sd, nn, ne, nd, True
+        return 0.0, 0.0, 0.0, -1.0, False
 
     def height_above_surface(self, pos_ned_m) -> float:
         """Signed distance of a point above the surface below it, along that surface's normal (m)."""
         n, e, d = (float(v) for v in pos_ned_m)
         if self.on_plane(n, e):
-            nn, ne, nd = self._n  # type: ignore[attr-defined]
-            return -nd * (self.plane_down(n, e) - d)
+            nn, ne, nd = self.surface_normal(n, e) if self._relief else self._n  # type: ignore
+            return -nd * (self.patch_down(n, e) - d)
         return -d
 
     def raycast(self, origin_ned_m, direction_ned) -> float:
@@ -135,6 +231,8 @@ class SlopeWorld:
         return self._raycast(on, oe, od, dn, de, dd)
 
     def _raycast(self, on: float, oe: float, od: float, dn: float, de: float, dd: float) -> float:
+        if self._relief:  # type: ignore[attr-defined]
+            return self._raycast_relief(on, oe, od, dn, de, dd)
         # in_patch / on_plane inlined (the plant calls this on every sensor sample)
         best = math.inf
         nn, ne, nd = self._n  # type: ignore[attr-defined]
@@ -154,6 +252,38 @@ class SlopeWorld:
                 if not (abs(hn - n0) <= hn_ and abs(he - e0) <= he_ and self.plane_down(hn, he) < 0.0):
                     best = t
         return best
+
+    def _raycast_relief(self, on: float, oe: float, od: float, dn: float, de: float, dd: float) -> float:
+        """Ray march over the height field (plane + relief inside the patch, ground outside)."""
+        if dd <= 0.0:
+            return math.inf
+        hn, he = self._half  # type: ignore[attr-defined]
+        gn, ge = self._grad  # type: ignore[attr-defined]
+        top = (self.patch_down_offset_m - (abs(gn) * hn + abs(ge) * he)
+               - abs(self.relief_height_m) - self.roughness_amplitude_m)  # highest possible surface
+        t_end = -od / dd  # the ground plane: nothing is below it
+        if t_end < 0.0:
+            return math.inf
+        t = max(0.0, (top - od) / dd)
+
+        def above(tt: float) -> bool:
+            return od + tt * dd < self.surface_height_below(on + tt * dn, oe + tt * de)
+
+        if not above(t):
+            return t
+        while t < t_end:
+            t1 = min(t + _MARCH_M, t_end)
+            if not above(t1):
+                lo, hi = t, t1
+                while hi - lo > 1e-6:
+                    mid = 0.5 * (lo + hi)
+                    if above(mid):
+                        lo = mid
+                    else:
+                        hi = mid
+                return hi
+            t = t1
+        return t_end
 
     def aligned_euler_rad(self, yaw_rad: float = 0.0) -> tuple[float, float, float]:
         """ZYX Euler (roll, pitch, yaw) of the attitude sitting flat on the plane with yaw ``yaw_rad``.
