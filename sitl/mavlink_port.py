@@ -34,6 +34,7 @@ _DECODER = FrameDecoder(mavlink)  # fast path for chunks of whole, valid frames 
 
 _MSG_ID = attrgetter("msg_id")
 _HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
+_DISTANCE_SENSOR = mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR
 
 
 class _Stream:
@@ -279,6 +280,9 @@ class Port:
                 if ab is not None:
                     cls, args = ab
                     self.send_args(cls, args())
+                    if mid == _DISTANCE_SENSOR:  # the extra rangefinders' (issue 18), if any
+                        for a in ep._extra_distance_sensor_args():
+                            self.send_args(cls, a)
                 else:
                     b = builders.get(mid)
                     msg = b() if b is not None else None

@@ -195,6 +195,29 @@ class TelemetryBuilders:
         return (self._sample_ms(), lo_cm, hi_cm, cur, M.MAV_DISTANCE_SENSOR_LASER, 0,
                 M.MAV_SENSOR_ROTATION_PITCH_270, 0, 0.05, 0.05, (0.0, 0.0, 0.0, 0.0), quality)
 
+    def _extra_distance_sensor_args(self) -> list[tuple]:
+        """DISTANCE_SENSOR arguments of the extra rangefinders (issue 18), sent right after id 0's
+        in the same stream slot (PX4 sends one message per distance_sensor instance); [] without."""
+        plant = getattr(self.ctx, "plant", None)
+        readings = getattr(plant, "last_ranges", ())
+        if len(readings) < 2:
+            return []
+        mounts = {m.sensor_id: m for m in plant.cfg.extra_rangefinders}
+        lo, hi = self.ctx.range_limits_m
+        lo_cm, hi_cm = int(round(lo * 100)), int(round(hi * 100))
+        t_ms = self._sample_ms()
+        out = []
+        for sid, r in readings[1:]:
+            m = mounts[sid]
+            if r == r and r >= 0:
+                cur, quality = max(0, min(65535, int(round(r * 100)))), 100
+            else:
+                cur, quality = hi_cm + 1, 0
+            q = m.quaternion_wxyz if m.orientation == M.MAV_SENSOR_ROTATION_CUSTOM else (0.0, 0.0, 0.0, 0.0)
+            out.append((t_ms, lo_cm, hi_cm, cur, M.MAV_DISTANCE_SENSOR_LASER, sid, m.orientation, 0,
+                        0.05, 0.05, q, quality))
+        return out
+
     def _altitude_args(self) -> tuple:
         e, c = self.ctx.est, self.ctx.commander
         amsl = ORIGIN_ALT_M - e.pos[2]

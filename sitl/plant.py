@@ -67,7 +67,7 @@ from sitl.dynamics import (
     rotmat_from_quat,
     rotmat_mul_t,
 )
-from sitl.sensors import DelayLine, SensorModel, SensorNoise
+from sitl.sensors import DelayLine, RangeFaults, RangefinderMount, SensorModel, SensorNoise, apply_range_faults
 from sitl.types import SensorFrame
 from sitl.vehicle import GRAVITY_M_S2, VehicleParams, paper_vehicle
 from sitl.world import SlopeWorld
@@ -125,6 +125,10 @@ class PlantConfig:
     range_max_m: float = 8.0  # m, rangefinder maximum range (NaN above)
     sensor_latency_s: float = 0.0  # s, age of the truth sense() reports
     range_offset_m: float = 0.0  # m, rangefinder calibration error added to every reading (before the limits)
+    # issue 18: more rangefinders (ids 1.., each its own DISTANCE_SENSOR) and faults of all of them;
+    # with either, Plant.last_ranges holds (id, reading) of every sensor after each sense()
+    extra_rangefinders: tuple[RangefinderMount, ...] = ()  # see sitl.sensors.RangefinderMount
+    range_faults: RangeFaults = field(default_factory=RangeFaults)  # default: no faults
     ground_effect: bool = True
     ground_effect_max: float = 1.25  # -, cap of the ground-effect thrust factor
     friction_mu: float = 0.6  # -, Coulomb friction coefficient
@@ -270,6 +274,7 @@ class Plant:
                                     cfg.range_min_m, cfg.range_max_m)
         self._latency = cfg.sensor_latency_s
         self._delay = DelayLine(cfg.sensor_latency_s)
+        self._init_extra_rangefinders(cfg, veh, rng)
         # ---- state ----
         self.t_s = 0.0
         pos, q, motors = self._start_pose()
@@ -278,6 +283,26 @@ class Plant:
         self._reset_bookkeeping()
 
     # ------------------------------------------------------------------ setup helpers
+    def _init_extra_rangefinders(self, cfg: PlantConfig, veh: VehicleParams, rng: np.random.Generator) -> None:
+        extras = tuple(cfg.extra_rangefinders)
+        for m in extras:
+            if not isinstance(m, RangefinderMount):
+                raise ValueError(f"extra_rangefinders: expected RangefinderMount entries, got {m!r}")
+        ids = [m.sensor_id for m in extras]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"extra_rangefinders: sensor ids must be unique, got {ids}")
+        #: (sensor id, reading m) of every rangefinder after the last sense(); () without extras/faults
+        self.last_ranges: tuple[tuple[int, float], ...] = ()
+        self._multi = bool(extras) or cfg.range_faults.any
+        if not self._multi:
+            return
+        # a child generator: the plant's own stream (disturbances, sensor noise) is untouched
+        self._rng_rf = rng.spawn(1)[0]
+        cx, cy, cz = veh.com_offset_frd_m
+        self._rf_extra = tuple(((m.pos_frd_m[0] - cx, m.pos_frd_m[1] - cy, m.pos_frd_m[2] - cz), m.dir_frd,
+                                m.sensor_id) for m in extras)
+        self._rf_std = cfg.sensor_noise_std.range_std_m if cfg.sensor_noise else 0.0
+
     def _start_pose(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
         cfg, w = self.cfg, self.world
         yaw = cfg.start_yaw_rad
@@ -772,4 +797,32 @@ class Plant:
         oe = pe + r21 * bx + r22 * by + r23 * bz
         od = pd + r31 * bx + r32 * by + r33 * bz
         rng_true = self.world._raycast(on, oe, od, r13, r23, r33) + self.cfg.range_offset_m
-        return self._sensors.values(snap, rng_true, r)
+        out = self._sensors.values(snap, rng_true, r)
+        if self._multi:
+            out = out[:6] + (self._extra_ranges(pn, pe, pd, r, out[6]),)
+        return out
+
+    def _extra_ranges(self, pn: float, pe: float, pd: float, r: tuple[float, ...], primary: float) -> float:
+        """Readings of the extra rangefinders (and faults of all): sets ``last_ranges``, returns
+        the primary's reading after its faults."""
+        r11, r12, r13, r21, r22, r23, r31, r32, r33 = r
+        cfg = self.cfg
+        lo, hi = cfg.range_min_m, cfg.range_max_m
+        faults = cfg.range_faults
+        g = self._rng_rf
+        readings = [(0, primary)]
+        for (bx, by, bz), (ux, uy, uz), sid in self._rf_extra:
+            dn = r11 * ux + r12 * uy + r13 * uz
+            de = r21 * ux + r22 * uy + r23 * uz
+            dd = r31 * ux + r32 * uy + r33 * uz
+            t = self.world._raycast(pn + r11 * bx + r12 * by + r13 * bz, pe + r21 * bx + r22 * by + r23 * bz,
+                                    pd + r31 * bx + r32 * by + r33 * bz, dn, de, dd) + cfg.range_offset_m
+            if math.isfinite(t) and self._rf_std > 0.0:
+                t += self._rf_std * float(g.standard_normal())
+            readings.append((sid, t if lo <= t <= hi else math.nan))
+        if faults.any:
+            u = g.random((len(readings), 2)).tolist()
+            readings = [(sid, apply_range_faults(v, faults, (a, b), lo, hi))
+                        for (sid, v), (a, b) in zip(readings, u)]
+        self.last_ranges = tuple(readings)
+        return readings[0][1]

@@ -157,3 +157,93 @@ class SensorModel:
             return (f(t), (f(qw), f(qx), f(qy), f(qz)), (f(wx), f(wy), f(wz)), (f(ax), f(ay), f(az)),
                     (f(pn), f(pe), f(pd)), (f(vn), f(ve), f(vd)), f(rng_m))
         return (t, (qw, qx, qy, qz), (wx, wy, wz), (ax, ay, az), (pn, pe, pd), (vn, ve, vd), float(rng_m))
+
+
+MAV_SENSOR_ROTATION_PITCH_270 = 25  # MAV_SENSOR_ORIENTATION: facing down (body +z)
+MAV_SENSOR_ROTATION_CUSTOM = 100  # MAV_SENSOR_ORIENTATION: given by DISTANCE_SENSOR.quaternion
+
+
+@dataclass(frozen=True)
+class RangefinderMount:
+    """One extra downward rangefinder (issue 18): where it sits and where it looks.
+
+    The vehicle's own rangefinder (``VehicleParams.rangefinder_pos_frd_m``, straight down) stays
+    sensor id 0; these are added. Measure the mount with a ruler from the airframe's geometric
+    centre; the direction from the bracket's tilt (a 15 deg outward tilt at azimuth a is
+    ``(sin 15 cos a, sin 15 sin a, cos 15)``).
+    """
+
+    pos_frd_m: tuple[float, float, float]  # m, sensor position, body FRD, from the geometric centre
+    dir_frd: tuple[float, float, float] = (0.0, 0.0, 1.0)  # -, unit look direction, body FRD
+    sensor_id: int = 1  # DISTANCE_SENSOR.id (0 is the vehicle's own rangefinder)
+
+    def __post_init__(self) -> None:
+        p = tuple(float(v) for v in self.pos_frd_m)
+        d = tuple(float(v) for v in self.dir_frd)
+        if len(p) != 3 or len(d) != 3 or not all(map(math.isfinite, p + d)):
+            raise ValueError(f"pos_frd_m / dir_frd: expected 3 finite components, got {p}, {d}")
+        nrm = math.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
+        if not nrm > 0.0:
+            raise ValueError(f"dir_frd: expected a non-zero vector, got {d}")
+        if not (0 < int(self.sensor_id) <= 255):
+            raise ValueError(f"sensor_id: expected 1..255 (0 is the vehicle's own), got {self.sensor_id!r}")
+        object.__setattr__(self, "pos_frd_m", p)
+        object.__setattr__(self, "dir_frd", (d[0] / nrm, d[1] / nrm, d[2] / nrm))
+
+    @property
+    def orientation(self) -> int:
+        """MAV_SENSOR_ORIENTATION: PITCH_270 when straight down, else CUSTOM (see :attr:`quaternion_wxyz`)."""
+        return MAV_SENSOR_ROTATION_PITCH_270 if self.dir_frd == (0.0, 0.0, 1.0) else MAV_SENSOR_ROTATION_CUSTOM
+
+    @property
+    def quaternion_wxyz(self) -> tuple[float, float, float, float]:
+        """DISTANCE_SENSOR.quaternion: the rotation taking body +x (MAVLink's zero rotation) to the
+        look direction (shortest arc), in the body frame."""
+        dx, dy, dz = self.dir_frd
+        # shortest arc from (1, 0, 0) to d: axis (1,0,0) x d = (0, -dz, dy), w = 1 + dx (normalised)
+        w, x, y, z = 1.0 + dx, 0.0, -dz, dy
+        n = math.sqrt(w * w + x * x + y * y + z * z)
+        if n < 1e-12:  # d = -x: half turn about z
+            return (0.0, 0.0, 0.0, 1.0)
+        return (w / n, x / n, y / n, z / n)
+
+
+@dataclass(frozen=True)
+class RangeFaults:
+    """Rangefinder faults (issue 18), per reading, independent; all off by default.
+
+    A real laser rangefinder loses the return on dark or wet ground and at grazing incidence
+    (dropouts), reports its maximum when nothing comes back (out of range), and now and then sees a
+    blade of grass, a rotor's shadow or dust (outliers: short readings). Measure the rates on the
+    ground with the sensor logging at a fixed height: the fraction of invalid / max / short readings.
+    """
+
+    dropout_prob: float = 0.0  # -, reading invalid (NaN: DISTANCE_SENSOR quality 0, max + 1 cm)
+    out_of_range_prob: float = 0.0  # -, reading exactly the sensor's max distance
+    outlier_prob: float = 0.0  # -, reading uniform between min distance and the true range
+
+    def __post_init__(self) -> None:
+        for name, v in vars(self).items():
+            if not (math.isfinite(v) and 0.0 <= v <= 1.0):
+                raise ValueError(f"{name}: expected a probability in [0, 1], got {v!r}")
+
+    @property
+    def any(self) -> bool:
+        return self.dropout_prob > 0 or self.out_of_range_prob > 0 or self.outlier_prob > 0
+
+
+def apply_range_faults(range_m: float, faults: RangeFaults, u: tuple[float, float],
+                       range_min_m: float, range_max_m: float) -> float:
+    """One reading after faults, from two uniforms ``u`` in [0, 1): ``u[0]`` picks the fault
+    (dropout, then out of range, then outlier, by cumulative probability), ``u[1]`` the outlier's value."""
+    p = u[0]
+    if p < faults.dropout_prob:
+        return math.nan
+    p -= faults.dropout_prob
+    if p < faults.out_of_range_prob:
+        return range_max_m
+    p -= faults.out_of_range_prob
+    if p < faults.outlier_prob:
+        hi = range_m if math.isfinite(range_m) else range_max_m
+        return range_min_m + u[1] * max(0.0, hi - range_min_m)
+    return range_m
