@@ -42,6 +42,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sinusoidal roughness amplitude on the patch (m)")
     g.add_argument("--roughness-wavelength", type=float, default=0.2, metavar="M",
                    help="roughness wavelength (m)")
+    g.add_argument("--rangefinder", action="append", default=[], metavar="ID:X,Y,Z[:DX,DY,DZ]",
+                   help="an extra downward rangefinder (repeatable; issue 18): DISTANCE_SENSOR id 1..255, "
+                        "mount in body FRD from the geometric centre (m), look direction in body FRD "
+                        "(default 0,0,1 = straight down); the vehicle's own stays id 0")
+    g.add_argument("--range-dropout", type=float, default=0.0, metavar="P",
+                   help="probability of an invalid reading (quality 0), every rangefinder")
+    g.add_argument("--range-out-of-range", type=float, default=0.0, metavar="P",
+                   help="probability of a reading at the sensor's max distance")
+    g.add_argument("--range-outliers", type=float, default=0.0, metavar="P",
+                   help="probability of a short reading (uniform between min distance and the truth)")
     g.add_argument("--height", type=float, default=1.0,
                    help="start height of the CoM above the surface for --start hover (m)")
     g.add_argument("--start", choices=("ground", "hover", "slope"), default="hover",
@@ -133,8 +143,24 @@ def write_result(path: str, sim, extra: dict[str, Any] | None = None) -> None:
     os.replace(tmp, path)
 
 
+def parse_rangefinder(text: str):
+    """``ID:X,Y,Z[:DX,DY,DZ]`` -> :class:`sitl.sensors.RangefinderMount` (ValueError names the option)."""
+    from sitl.sensors import RangefinderMount
+
+    parts = text.split(":")
+    try:
+        if len(parts) not in (2, 3):
+            raise ValueError("expected 2 or 3 ':'-separated fields")
+        pos = tuple(float(v) for v in parts[1].split(","))
+        d = tuple(float(v) for v in parts[2].split(",")) if len(parts) == 3 else (0.0, 0.0, 1.0)
+        return RangefinderMount(pos, d, int(parts[0]))
+    except ValueError as exc:
+        raise ValueError(f"--rangefinder: expected ID:X,Y,Z[:DX,DY,DZ], got {text!r} ({exc})") from exc
+
+
 def _make_sim(args):
     from sitl.plant import PlantConfig
+    from sitl.sensors import RangeFaults
     from sitl.sim import SimConfig, Simulation
     from sitl.vehicle import mismatch_paper, paper_vehicle
     from sitl.vehicle_file import load_vehicle
@@ -147,6 +173,8 @@ def _make_sim(args):
                      relief_offset_m=args.relief_offset, relief_azimuth_deg=args.relief_azimuth_deg,
                      relief_width_m=args.relief_width, roughness_amplitude_m=args.roughness,
                      roughness_wavelength_m=args.roughness_wavelength,
+                     extra_rangefinders=tuple(parse_rangefinder(t) for t in args.rangefinder),
+                     range_faults=RangeFaults(args.range_dropout, args.range_out_of_range, args.range_outliers),
                      start=args.start, start_height_m=args.height,
                      wind_ned_m_s=(args.wind, args.wind_east, 0.0), gust_std_m_s=args.gust)
     overrides = dict(vfile.px4_params) if vfile is not None else {}
