@@ -107,11 +107,17 @@ def test_sitl_rangefinders_fit_the_true_plane():
 
 
 @pytest.mark.slow
-def test_sitl_step_under_the_footprint_is_refused():
-    pc = PlantConfig(nominal=paper_vehicle(), slope_roll_deg=5.0, relief_kind="step", relief_height_m=0.08,
-                     relief_offset_m=0.15, relief_azimuth_deg=0.0, extra_rangefinders=EXTRAS,
-                     range_faults=FAULTS)
+@pytest.mark.parametrize("relief", [
+    dict(relief_kind="step", relief_height_m=0.08, relief_offset_m=0.15, relief_azimuth_deg=0.0),
+    dict(relief_kind="ridge", relief_height_m=0.05, relief_width_m=0.3),
+    dict(relief_kind="bump", relief_height_m=0.05, relief_width_m=0.3),
+], ids=["step", "ridge", "bump"])
+def test_sitl_non_planar_under_the_footprint_is_refused(relief):
+    """Measured (seed 11, 6 s): footprint inlier fraction 0.73 (step), 0.65 (ridge), 0.05 (bump)."""
+    pc = PlantConfig(nominal=paper_vehicle(), slope_roll_deg=5.0, extra_rangefinders=EXTRAS,
+                     range_faults=FAULTS, **relief)
     rays, sim, _info = collect(pc, 6.0, 11)
     fit = _fit(rays, sim)
-    print(f"SITL step: planar {fit.planar} ({fit.reason}), inliers {fit.inlier_fraction:.3f}")
+    print(f"SITL {relief['relief_kind']}: planar {fit.planar} ({fit.reason}), inliers "
+          f"{fit.inlier_fraction:.3f}, footprint {fit.footprint_inlier_fraction:.3f}")
     assert not fit.planar and fit.reason == "not planar under the footprint"
