@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as M
 
-from companion.estimation.plane_fit import PlaneFitConfig, RangeRays, fit_plane, normal_angle_error_rad
+from companion.estimation.plane_fit import (PlaneFitConfig, RangeRays, fit_plane, normal_angle_error_rad,
+                                            sensor_direction_frd)
 from sitl.plant import PlantConfig
 from sitl.sensors import RangeFaults, RangefinderMount
 from sitl.sim import SimConfig, Simulation
@@ -27,15 +28,6 @@ EXTRAS = tuple(RangefinderMount((0.1 * math.cos(a), 0.1 * math.sin(a), 0.05),
                                 sensor_id=i + 1)
                for i, a in enumerate(np.radians([0.0, 120.0, 240.0])))
 FAULTS = RangeFaults(dropout_prob=0.03, out_of_range_prob=0.01, outlier_prob=0.01)
-
-
-def _dir_from_distance_sensor(m) -> tuple[float, float, float]:
-    """Look direction (body FRD) from DISTANCE_SENSOR orientation / quaternion (rotates body +x)."""
-    if m.orientation == M.MAV_SENSOR_ROTATION_PITCH_270:
-        return (0.0, 0.0, 1.0)
-    assert m.orientation == M.MAV_SENSOR_ROTATION_CUSTOM
-    w, x, y, z = m.quaternion
-    return (1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y))
 
 
 def collect(pc: PlantConfig, seconds: float, seed: int) -> tuple[RangeRays, Simulation, dict]:
@@ -74,7 +66,7 @@ def collect(pc: PlantConfig, seconds: float, seed: int) -> tuple[RangeRays, Simu
         ia = ta[np.argmin(np.abs(ta - m.time_boot_ms))]
         ip = tp[np.argmin(np.abs(tp - m.time_boot_ms))]
         r = m.current_distance / 100.0 if m.signal_quality > 0 else math.nan
-        rows.append((pos[ip], att[ia], mounts[m.id], _dir_from_distance_sensor(m), r))
+        rows.append((pos[ip], att[ia], mounts[m.id], sensor_direction_frd(m.orientation, m.quaternion), r))
     ids = {m.id for m in ds}
     rays = RangeRays(*(np.array([row[i] for row in rows], dtype=float) for i in range(5)))
     return rays, sim, {"ids": ids, "n": len(ds)}

@@ -135,12 +135,59 @@ class PlaneFit:
     reason: str  # "" when planar
 
     @property
+    def normal_std_mrad(self) -> float:
+        """:attr:`normal_std_rad` in mrad (the unit the landing's attitude error is quoted in)."""
+        return self.normal_std_rad * 1e3
+
+    def to_dict(self) -> dict:
+        """JSON-able summary for the log and the report (NaN stays NaN: the writer decides)."""
+        roll, pitch = self.slope_roll_pitch_rad if self.n_valid and math.isfinite(self.slope_rad) \
+            else (math.nan, math.nan)
+        return {"planar": self.planar, "reason": self.reason,
+                "normal_ned": [float(v) for v in self.normal_ned], "height_down_m": self.height_down_m,
+                "slope_rad": self.slope_rad, "slope_roll_rad": roll, "slope_pitch_rad": pitch,
+                "normal_std_mrad": self.normal_std_mrad, "height_std_m": self.height_std_m,
+                "residual_rms_m": self.residual_rms_m, "inlier_fraction": self.inlier_fraction,
+                "footprint_inlier_fraction": self.footprint_inlier_fraction,
+                "n_valid": self.n_valid, "n_inliers": self.n_inliers}
+
+    @property
     def slope_roll_pitch_rad(self) -> tuple[float, float]:
         """The plane as the (roll, pitch) of a vehicle sitting on it at yaw 0 (``sitl.world``'s convention)."""
         nn, ne, nd = (float(v) for v in self.normal_ned)
         roll = math.asin(max(-1.0, min(1.0, ne)))
         pitch = math.atan2(-nn, -nd)
         return roll, pitch
+
+
+MAV_SENSOR_ROTATION_NONE = 0  # MAV_SENSOR_ORIENTATION: facing forward (body +x)
+MAV_SENSOR_ROTATION_PITCH_270 = 25  # facing down (body +z)
+MAV_SENSOR_ROTATION_CUSTOM = 100  # given by DISTANCE_SENSOR.quaternion (rotation of body +x)
+
+
+def sensor_direction_frd(orientation: int, quaternion_wxyz=(0.0, 0.0, 0.0, 0.0)) -> tuple[float, float, float]:
+    """Unit look direction (body FRD) of a DISTANCE_SENSOR from its ``orientation`` and ``quaternion``.
+
+    MAVLink: the zero rotation faces body +x; ``CUSTOM`` (100) takes the direction from the
+    quaternion (w, x, y, z) applied to +x. Supported: NONE (0), PITCH_270 (25: down), CUSTOM.
+
+    Raises
+    ------
+    ValueError
+        Another orientation, or a CUSTOM quaternion that is not a rotation.
+    """
+    if orientation == MAV_SENSOR_ROTATION_PITCH_270:
+        return (0.0, 0.0, 1.0)
+    if orientation == MAV_SENSOR_ROTATION_NONE:
+        return (1.0, 0.0, 0.0)
+    if orientation != MAV_SENSOR_ROTATION_CUSTOM:
+        raise ValueError(f"orientation: expected MAV_SENSOR_ORIENTATION 0, 25 or 100, got {orientation!r}")
+    w, x, y, z = (float(v) for v in quaternion_wxyz)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if not (math.isfinite(n) and abs(n - 1.0) < 1e-3):
+        raise ValueError(f"quaternion: expected a unit quaternion for orientation CUSTOM, got {quaternion_wxyz!r}")
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return (1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z), 2.0 * (x * z - w * y))
 
 
 def rotate_frd_to_ned(q_wxyz: np.ndarray, v_frd: np.ndarray) -> np.ndarray:

@@ -22,6 +22,7 @@ from companion.estimation.plane_fit import (
     hit_points_ned,
     normal_angle_error_rad,
     rotate_frd_to_ned,
+    sensor_direction_frd,
 )
 
 
@@ -204,3 +205,31 @@ def test_bad_shapes_and_config():
         PlaneFitConfig(inlier_tol_m=0.0)
     with pytest.raises(ValueError, match="min_inlier_fraction"):
         PlaneFitConfig(min_inlier_fraction=1.5)
+
+
+def test_sensor_direction_from_distance_sensor_fields():
+    assert sensor_direction_frd(25) == (0.0, 0.0, 1.0)
+    assert sensor_direction_frd(0) == (1.0, 0.0, 0.0)
+    # CUSTOM: 90 deg about -y takes +x to +z (down); 20 deg outward tilt towards +x
+    h = math.radians(45.0)
+    assert np.allclose(sensor_direction_frd(100, (math.cos(h), 0.0, -math.sin(h), 0.0)), (0, 0, 1), atol=1e-12)
+    a = math.radians(70.0) / 2  # rotate +x by 70 deg towards +z: 20 deg from straight down
+    assert np.allclose(sensor_direction_frd(100, (math.cos(a), 0.0, -math.sin(a), 0.0)),
+                       (math.sin(math.radians(20)), 0.0, math.cos(math.radians(20))), atol=1e-12)
+    with pytest.raises(ValueError, match="orientation"):
+        sensor_direction_frd(24)
+    with pytest.raises(ValueError, match="quaternion"):
+        sensor_direction_frd(100, (0.0, 0.0, 0.0, 0.0))
+
+
+def test_fit_summary_is_json_ready():
+    import json
+
+    surface, _n = _plane(8.0, 60.0)
+    fit = fit_plane(_survey(surface, np.random.default_rng(9)), PlaneFitConfig(), np.random.default_rng(0))
+    d = json.loads(json.dumps(fit.to_dict()))
+    assert d["planar"] is True and d["normal_std_mrad"] == pytest.approx(fit.normal_std_rad * 1e3)
+    assert math.degrees(math.hypot(d["slope_roll_rad"], d["slope_pitch_rad"])) == pytest.approx(8.0, abs=0.3)
+    failed = fit_plane(_survey(surface, np.random.default_rng(9), dropouts=1.0), PlaneFitConfig(),
+                       np.random.default_rng(0)).to_dict()
+    assert failed["planar"] is False and failed["reason"] == "too few valid readings"
