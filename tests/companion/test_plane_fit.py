@@ -1,7 +1,7 @@
 """companion.estimation.plane_fit against synthetic rangefinder data with a known surface.
 
 The synthetic survey: the vehicle hovers 1.5 m above the landing point and at 8 points on a 0.6 m
-circle around it, with small random tilts; 4 rangefinders (one straight down at the centre, three
+circle (0.8 m in one case) around it, with small random tilts; 4 rangefinders (one straight down at the centre, three
 tilted 15 deg outwards at 120 deg apart, mounted 10 cm off the centre) sample at 50 Hz for 8 s
 (400 samples per sensor). Noise as the SITL's defaults: range 5 mm, position 1 cm, attitude 2 mrad
 per axis, and 2 % outliers (random ranges) plus 3 % dropouts.
@@ -71,10 +71,12 @@ _DIRS = np.array([[0.0, 0.0, 1.0]] + [[math.sin(math.radians(15)) * math.cos(a),
                                       for a in np.radians([0, 120, 240])])
 
 
-def _survey(surface, rng, outliers=0.02, dropouts=0.03, range_std=0.005, pos_std=0.01, att_std=0.002):
+def _survey(surface, rng, outliers=0.02, dropouts=0.03, range_std=0.005, pos_std=0.01, att_std=0.002,
+            radius_m=0.6):
     n_per = 400  # per sensor: 50 Hz x 8 s
     k = np.arange(n_per)
-    wp = np.array([[0.0, 0.0]] + [[0.6 * math.cos(a), 0.6 * math.sin(a)] for a in np.radians(np.arange(0, 360, 45))])
+    wp = np.array([[0.0, 0.0]] + [[radius_m * math.cos(a), radius_m * math.sin(a)]
+                                  for a in np.radians(np.arange(0, 360, 45))])
     ne = wp[(k * len(wp)) // n_per]
     pos = np.column_stack([ne, surface(ne[:, 0], ne[:, 1]) - 1.5])
     roll, pitch = rng.normal(0, 0.03, n_per), rng.normal(0, 0.03, n_per)
@@ -117,14 +119,19 @@ def test_exact_plane_recovered():
     assert fit.inlier_fraction == 1.0
 
 
-def test_normal_error_vs_predicted_uncertainty_over_slopes_and_azimuths():
-    """Slopes 0-25 deg, azimuths 0-360 deg, SITL-like noise and outliers: p95 error and calibration."""
+@pytest.mark.parametrize("radius_m,p95_bound", [(0.6, 2.0e-3), (0.8, 1.5e-3)])
+def test_normal_error_vs_predicted_uncertainty_over_slopes_and_azimuths(radius_m, p95_bound):
+    """Slopes 0-25 deg, azimuths 0-360 deg, SITL-like noise and outliers: p95 error and calibration.
+
+    Measured p95 (seed 18, 72 planes): 1.57 mrad on the 0.6 m survey circle, 1.35 mrad on 0.8 m
+    (the issue's 1.5 mrad target needs the wider survey at 1 cm white position noise).
+    """
     errs, ratios, stds = [], [], []
     rng = np.random.default_rng(18)
     for slope in (0.0, 5.0, 10.0, 15.0, 20.0, 25.0):
         for az in range(0, 360, 30):
             surface, n_true = _plane(slope, az)
-            fit = fit_plane(_survey(surface, rng), PlaneFitConfig(), rng)
+            fit = fit_plane(_survey(surface, rng, radius_m=radius_m), PlaneFitConfig(), rng)
             assert fit.planar, (slope, az, fit.reason)
             e = normal_angle_error_rad(fit.normal_ned, n_true)
             errs.append(e)
@@ -133,12 +140,10 @@ def test_normal_error_vs_predicted_uncertainty_over_slopes_and_azimuths():
             assert abs(fit.height_down_m - surface(0.0, 0.0)) < 0.005
             assert 0.9 < fit.inlier_fraction <= 1.0
     p95 = float(np.percentile(errs, 95))
-    print(f"synthetic normal error p95 {p95 * 1e3:.3f} mrad, max {max(errs) * 1e3:.3f} mrad, "
+    print(f"survey radius {radius_m} m: synthetic normal error p95 {p95 * 1e3:.3f} mrad, max {max(errs) * 1e3:.3f} mrad, "
           f"median predicted std {np.median(stds) * 1e3:.3f} mrad, "
           f"error/std median {np.median(ratios):.2f} p95 {np.percentile(ratios, 95):.2f} (n={len(errs)})")
-    # measured 1.57 mrad with this survey (8 s, 0.6 m circle, 1 cm white position noise): the
-    # issue's 1.5 mrad target needs a longer or wider survey; the bound guards the fit, not the survey
-    assert p95 < 2.0e-3
+    assert p95 < p95_bound
     # the predicted std describes the error: for a 2-D isotropic error with 1-sigma cone s, |e| / s
     # has median sqrt(ln 4) / sqrt(2) = 0.83 and p95 1.73
     assert 0.5 < float(np.median(ratios)) < 1.3
