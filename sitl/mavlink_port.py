@@ -48,6 +48,7 @@ _MSG_ID = attrgetter("msg_id")
 _HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 #: MavlinkStream::update() sends this early: 3/10 of the main-loop delay (1500 us, MAVLINK_MIN_INTERVAL)
 _EARLY_US = 450
+_DISTANCE_SENSOR = mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR
 
 
 class _Stream:
@@ -304,6 +305,9 @@ class Port:
                 if ab is not None:
                     cls, args = ab
                     self.send_args(cls, args())
+                    if mid == _DISTANCE_SENSOR:  # the extra rangefinders' (issue 18), if any
+                        for a in ep._extra_distance_sensor_args():
+                            self.send_args(cls, a)
                 else:
                     b = builders.get(mid)
                     msg = b() if b is not None else None
