@@ -17,6 +17,7 @@ from typing import Any
 
 from companion.errors import ConfigError
 from companion.estimation.estimator import EstimatorConfig
+from companion.estimation.latency import LatencyConfig
 from companion.identify.config import IdentifyConfig
 from companion.touchdown import TouchdownConfig
 
@@ -86,8 +87,9 @@ class SlopeConfig:
     pitch_deg: float = 0.0
 
     def __post_init__(self) -> None:
-        _check_range("slope", self, "roll_deg", -30.0, 30.0)
-        _check_range("slope", self, "pitch_deg", -30.0, 30.0)
+        # deg: +-45 is the SITL world's limit; the campaign's stress envelope goes to 35 deg
+        _check_range("slope", self, "roll_deg", -45.0, 45.0)
+        _check_range("slope", self, "pitch_deg", -45.0, 45.0)
 
 
 @dataclass(frozen=True)
@@ -187,6 +189,7 @@ class AppConfig:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     gear: GearConfig = field(default_factory=GearConfig)
     touchdown: TouchdownConfig = field(default_factory=TouchdownConfig)
+    latency: LatencyConfig = field(default_factory=LatencyConfig)   # online setpoint -> rate delay estimate
     controller: Any = field(default_factory=_controller_default)
     identify: IdentifyConfig = field(default_factory=IdentifyConfig)   # `companion identify` only
 

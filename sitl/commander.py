@@ -19,10 +19,17 @@ This module runs the periodic part (:meth:`Commander.update`, 100 Hz) and the fa
 * **Auto-disarm** (the ``_auto_disarm_landed`` hysteresis of Commander.cpp): ``COM_DISARM_PRFLT``
   s after arming if no takeoff was detected since arming, ``COM_DISARM_LAND`` s after landing
   otherwise (<= 0 disables).
-* **Offboard loss**: in OFFBOARD without a fresh signal the ``COM_OBL_RC_ACT`` action runs
+* **Offboard loss**: armed in OFFBOARD without a fresh signal the ``COM_OBL_RC_ACT`` action runs
   (src/modules/commander/failsafe/failsafe.cpp, ``fromOffboardLossActParam``) and the *intended*
   mode is rewritten to the fallback, so the vehicle does not return to OFFBOARD by itself when the
-  stream resumes.
+  stream resumes. **Disarmed, no failsafe runs**: ``FailsafeBase::getSelectedAction`` in
+  src/modules/commander/failsafe/framework.cpp returns ``Action::None`` when ``!state.armed``. So
+  after an OFFBOARD landing (auto-disarm, then the companion stops streaming) the vehicle stays in
+  OFFBOARD, disarmed, as PX4 main SIH does (measured: still OFFBOARD 2 s after the stream stopped).
+* **Boot**: on the ground the vehicle starts disarmed in Hold (AUTO_LOITER): ``Commander()`` sets
+  ``nav_state = _user_mode_intention.get()`` (src/modules/commander/Commander.cpp), whose initial
+  value is AUTO_LOITER (src/modules/commander/UserModeIntention.hpp); measured on PX4 main SIH: the
+  first HEARTBEAT on the GCS link has custom mode 4/3 (AUTO.LOITER), disarmed.
 * **Manual control**: this SITL has no RC. Unless ``COM_RC_IN_MODE = 4`` (stick input disabled) it
   behaves as if a joystick with centred sticks were connected (POSCTL holds position, ALTCTL holds
   altitude, STABILIZED/MANUAL hold level attitude at MPC_THR_HOVER, ACRO holds zero rates). With
@@ -47,7 +54,8 @@ from sitl.estimate import VehicleEstimate
 from sitl.flight_control import AttitudeControl, PositionControl, q_from_euler
 from sitl.land_detector import Hysteresis, LandDetector
 from sitl.px4_modes import (CLIMB_RATE_MODES, FORCE_MAGIC, MANUAL_MODES, MODE_BY_CUSTOM,
-                            OFFBOARD_LOSS_ACTIONS, POSITION_MODES, LandedState, MavResult, Mode)
+                            OFFBOARD_LOSS_ACTIONS, POSITION_MODES, PREVENT_ARMING, LandedState,
+                            MavResult, Mode)
 
 __all__ = [
     "Mode", "LandedState", "MavResult", "VehicleEstimate", "Hysteresis", "LandDetector",
@@ -114,6 +122,7 @@ class Commander(OffboardInput, CommandHandlers, FlightTasks):
         self.armed = in_air
         self.mode = Mode.AUTO_LOITER
         self.user_intended_mode = Mode.AUTO_LOITER
+        self.mode_after_disarm = Mode.AUTO_LOITER   # UserModeIntention's _nav_state_after_disarming
         self.failsafe = False
         self.failsafe_events: list[FailsafeEvent] = []
         self.terminated = False
@@ -151,6 +160,10 @@ class Commander(OffboardInput, CommandHandlers, FlightTasks):
         self.battery_used_mah = 0.0
         self.battery_current_a = 0.0
         self.messages_rejected = 0
+        #: (t_s, mode name, armed, estimated NED position m) at the start and at every change: what
+        #: PX4's vehicle_status logs, with where it happened
+        self.history: list[tuple[float, str, bool, tuple]] = [
+            (self.t_s, self.mode.name, self.armed, tuple(self.est.pos))]
 
     # ------------------------------------------------------------------ state accessors
     @property
@@ -202,6 +215,9 @@ class Commander(OffboardInput, CommandHandlers, FlightTasks):
         self._statustext(severity, text)
 
     def _changed(self) -> None:
+        h = self.history
+        if not h or h[-1][1:3] != (self.mode.name, self.armed):
+            h.append((self.t_s, self.mode.name, self.armed, tuple(self.est.pos)))
         self._on_change()
 
     def _set_mode(self, mode: Mode, intended: bool = True) -> None:
@@ -209,6 +225,10 @@ class Commander(OffboardInput, CommandHandlers, FlightTasks):
         self.mode = mode
         if intended:
             self.user_intended_mode = mode
+            # UserModeIntention::_nav_state_after_disarming: modes that do not prevent arming and
+            # are not a take-off (and Termination, which is never left)
+            if (mode not in PREVENT_ARMING and mode is not Mode.AUTO_TAKEOFF) or mode is Mode.TERMINATION:
+                self.mode_after_disarm = mode
         if mode is not old:
             self._enter_mode(mode, old)
             log.info("t=%.3f mode %s -> %s", self.t_s, old.name, mode.name)
@@ -266,7 +286,7 @@ class Commander(OffboardInput, CommandHandlers, FlightTasks):
         self.t_s = t
         self.est = est
         # --- offboard loss failsafe
-        if self.mode is Mode.OFFBOARD and not self.offboard_signal_fresh(t):
+        if self.armed and self.mode is Mode.OFFBOARD and not self.offboard_signal_fresh(t):
             if not self._of_lost_latched:
                 self._offboard_lost()
         # --- manual control unavailable in a manual mode (COM_RC_IN_MODE changed to 4)

@@ -5,6 +5,15 @@ Follows ``Commander::handle_command`` and the arming checks of src/modules/comma
 in OFFBOARD without a fresh offboard signal and in manual modes without manual control;
 ``param2 = 21196`` forces. Disarming in the air is denied unless forced. Home is (re)set on arming
 while landed.
+
+Arming in OFFBOARD: ``Commander::arm()`` asks ``HealthAndArmingChecks::canArm(nav_state)``, and the
+offboard signal is a *mode requirement* of OFFBOARD (HealthAndArmingChecks/checks/offboardCheck.cpp
+sets ``offboard_control_signal_lost``: "This is a mode requirement, no need to report"), so the only
+text PX4 sends is the generic one, measured on PX4 main SIH: "Arming denied: Resolve system health
+failures first" (TEMPORARILY_REJECTED). With a fresh setpoint stream PX4 arms in OFFBOARD
+(measured: ACCEPTED). After an OFFBOARD landing the companion's stream stops and the vehicle stays
+in OFFBOARD, disarmed (see :mod:`sitl.commander`), so arming is refused until a mode that can arm
+is selected or the stream resumes.
 """
 
 from __future__ import annotations
@@ -14,7 +23,10 @@ import math
 from sitl.commander_cascade import TakeoffState
 from sitl.px4_modes import MANUAL_MODES, PREVENT_ARMING, MODE_BY_CUSTOM, MavResult, Mode
 
-__all__ = ["CommandHandlers"]
+__all__ = ["CommandHandlers", "ARMING_DENIED_HEALTH"]
+
+#: PX4's STATUSTEXT when a mode requirement fails at arming (Commander.cpp / HealthAndArmingChecks)
+ARMING_DENIED_HEALTH = "Arming denied: Resolve system health failures first"
 
 _NAN = math.nan
 
@@ -26,7 +38,7 @@ class CommandHandlers:
         if self.mode in PREVENT_ARMING:
             return f"Arming denied: not available in {self.mode.name}"
         if self.mode is Mode.OFFBOARD and not self.offboard_signal_fresh():
-            return "Arming denied: no offboard signal"
+            return ARMING_DENIED_HEALTH
         if self.mode in MANUAL_MODES and not self.manual_control_available:
             return "Arming denied: manual control lost"
         return None
@@ -71,6 +83,10 @@ class CommandHandlers:
         self._takeoff = TakeoffState.DISARMED
         self._text(6, why)
         self._changed()
+        # UserModeIntention::onDisarm(): back to the last user-selected mode that can arm (after a
+        # Land or RTL: the mode before it; after an OFFBOARD landing: OFFBOARD)
+        if self.mode is not self.mode_after_disarm:
+            self._set_mode(self.mode_after_disarm)
 
     # ------------------------------------------------------------------ modes
     def command_set_mode(self, base_mode: float, main: float, sub: float) -> MavResult:
@@ -104,17 +120,21 @@ class CommandHandlers:
         return self.request_mode(mode)
 
     def request_mode(self, mode: Mode) -> MavResult:
+        """A user's mode change, as ``UserModeIntention::change()`` (src/modules/commander/
+        UserModeIntention.cpp): "Always allow mode change while disarmed"; armed, only a mode that
+        can run now (OFFBOARD needs a fresh offboard signal, the manual modes manual control)."""
         if mode is self.mode:
             self.user_intended_mode = mode
             return MavResult.ACCEPTED
-        if mode is Mode.OFFBOARD and not self.offboard_signal_fresh():
-            self._text(2, "Switching to Offboard is currently not available")
-            return MavResult.TEMPORARILY_REJECTED
-        if mode in MANUAL_MODES and not self.manual_control_available:
-            self._text(2, f"Switching to {mode.name} is currently not available: no manual control")
-            return MavResult.TEMPORARILY_REJECTED
-        if self.terminated and self.armed:
-            return MavResult.TEMPORARILY_REJECTED
+        if self.armed:
+            if mode is Mode.OFFBOARD and not self.offboard_signal_fresh():
+                self._text(2, "Switching to Offboard is currently not available")
+                return MavResult.TEMPORARILY_REJECTED
+            if mode in MANUAL_MODES and not self.manual_control_available:
+                self._text(2, f"Switching to {mode.name} is currently not available: no manual control")
+                return MavResult.TEMPORARILY_REJECTED
+            if self.terminated:
+                return MavResult.TEMPORARILY_REJECTED
         self.failsafe = False
         self._of_lost_latched = False
         self._set_mode(mode)

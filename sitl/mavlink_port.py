@@ -3,7 +3,19 @@
 Like one PX4 ``mavlink`` instance (src/modules/mavlink/mavlink_main.cpp in PX4-Autopilot): its own
 parser, sequence counter, signing link id and stream rates (MAV_CMD_SET_MESSAGE_INTERVAL). Received
 bytes wait out the simulated link latency; a datagram's partial frame at its end is discarded
-instead of being joined to the next datagram.
+instead of being joined to the next datagram. On an Onboard link the frames the autopilot sends wait
+out the telemetry latency (``MavlinkEndpoint.telemetry_latency_us``) before they reach the receiver.
+
+Streams are scheduled as ``MavlinkStream::update()`` (src/modules/mavlink/mavlink_stream.cpp) does:
+a stream is due once ``dt > interval - 3/10 of the main-loop delay`` (1.5 ms on PX4 SITL's links:
+450 us early); it sends only a topic sample newer than the one it sent last
+(:data:`sitl.mavlink_telemetry.SOURCE_PERIOD_US`), else it waits for the next one; after a send
+``_last_sent`` advances by one interval if ``dt < 1.5 interval`` (so the average rate holds), else
+jumps to now. The first send takes the phase of the moment the stream was configured (PX4: of its
+first send, one main-loop period later at most). A stream asked for faster than its topic
+publishes gets the topic's rate, and the samples of a stream slower than its topic come on the
+topic's grid (LOCAL_POSITION_NED at 30 Hz from a 125 Hz topic: 32/40 ms apart, median 32 ms, as
+measured on PX4 main SIH).
 """
 
 from __future__ import annotations
@@ -17,7 +29,8 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl.mavlink_telemetry import COMPID, MAX_STREAM_RATE_HZ, NORMAL_RATES_HZ, ONBOARD_RATES_HZ, SYSID
+from sitl.mavlink_telemetry import (COMPID, MAX_STREAM_RATE_HZ, NORMAL_RATES_HZ, ONBOARD_RATES_HZ,
+                                    SOURCE_PERIOD_US, SYSID)
 from sitl.mavwire import FrameDecoder, FrameEncoder, split_frames
 
 if TYPE_CHECKING:
@@ -33,15 +46,21 @@ _DECODER = FrameDecoder(mavlink)  # fast path for chunks of whole, valid frames 
 
 _MSG_ID = attrgetter("msg_id")
 _HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
+#: MavlinkStream::update() sends this early: 3/10 of the main-loop delay (1500 us, MAVLINK_MIN_INTERVAL)
+_EARLY_US = 450
+_DISTANCE_SENSOR = mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR
 
 
 class _Stream:
-    __slots__ = ("msg_id", "interval_us", "due_us")
+    __slots__ = ("msg_id", "interval_us", "due_us", "source_us", "last_sent_us", "last_sample")
 
     def __init__(self, msg_id: int, interval_us: int, due_us: int) -> None:
         self.msg_id = msg_id
         self.interval_us = interval_us
         self.due_us = due_us
+        self.source_us = SOURCE_PERIOD_US.get(msg_id, 0)   # 0: no topic gating
+        self.last_sent_us = -1                             # never sent
+        self.last_sample = -1                              # index of the topic sample sent last
 
 
 class _RxChunk(NamedTuple):
@@ -87,6 +106,10 @@ class Port:
         self._param_queue: collections.deque[int] = collections.deque()
         self.peer: tuple[int, int] | None = None  # (sysid, compid) of the last HEARTBEAT seen
         self.stats = collections.Counter()
+        # autopilot -> peer latency (us) of this link: the telemetry latency on Onboard links (the
+        # companion's), none on Normal (GCS) ones; frames wait in _tx_delayed until they are due
+        self.tx_latency_us = int(endpoint.telemetry_latency_us) if mode == "onboard" else 0
+        self._tx_delayed: collections.deque[tuple[int, bytes]] = collections.deque()
         # PX4's Mavlink::_rate_mult: every stream but HEARTBEAT runs at interval / rate_mult; a
         # rate-limited front end (sitl.serial_link) lowers it when the streams exceed MAV_x_RATE
         self.rate_mult = 1.0
@@ -160,11 +183,29 @@ class Port:
 
     def _transmit(self, fn: Callable[[bytes], None], buf: bytes) -> None:
         self.stats["tx"] += 1
+        if self.tx_latency_us:
+            self._tx_delayed.append((self._ep.ctx.t_us + self.tx_latency_us, buf))
+            return
         try:
             fn(buf)
         except Exception:  # a broken receiver must not stop the autopilot
             self.stats["receiver_errors"] += 1
             log.exception("port %s: receiver raised", self.name)
+
+    def _release(self, now_us: int) -> None:
+        """Hand the delayed frames that are due at ``now_us`` to the receiver, oldest first."""
+        q = self._tx_delayed
+        while q and q[0][0] <= now_us:
+            _, buf = q.popleft()
+            fn = self._receiver
+            if fn is None:
+                self.stats["tx_delayed_dropped"] += 1
+                continue
+            try:
+                fn(buf)
+            except Exception:  # a broken receiver must not stop the autopilot
+                self.stats["receiver_errors"] += 1
+                log.exception("port %s: receiver raised", self.name)
 
     def _deliver(self, t_s: float) -> None:
         q = self._queue
@@ -251,11 +292,22 @@ class Port:
         builders, arg_builders = ep._builders, ep._arg_builders
         for st in due:
             mid = st.msg_id
+            period = st.source_us
+            if period:
+                k = now_us // period
+                if k == st.last_sample:    # nothing new since the last send: the next sample
+                    st.due_us = (k + 1) * period
+                    heappush(sched, (st.due_us, mid, st))
+                    continue
+                st.last_sample = k
             if self._receiver is not None:
                 ab = arg_builders.get(mid)
                 if ab is not None:
                     cls, args = ab
                     self.send_args(cls, args())
+                    if mid == _DISTANCE_SENSOR:  # the extra rangefinders' (issue 18), if any
+                        for a in ep._extra_distance_sensor_args():
+                            self.send_args(cls, a)
                 else:
                     b = builders.get(mid)
                     msg = b() if b is not None else None
@@ -264,9 +316,12 @@ class Port:
             iv = st.interval_us
             if self.rate_mult < 1.0 and mid != _HEARTBEAT:  # PX4 never slows its const-rate stream
                 iv = int(iv / self.rate_mult)
-            st.due_us += iv
-            if st.due_us <= now_us:
-                st.due_us = now_us + iv
+            last = st.last_sent_us
+            if last < 0:     # the first send: the stream's phase is when it was configured
+                st.last_sent_us = min(st.due_us, now_us)
+            else:
+                st.last_sent_us = last + iv if now_us - last < 1.5 * iv else now_us
+            st.due_us = max(st.last_sent_us + iv - (_EARLY_US if iv > _EARLY_US else 0), now_us + 1)
             heappush(sched, (st.due_us, mid, st))
         if self._schedule is not sched:  # streams reconfigured from inside a receiver
             self._rebuild_schedule()

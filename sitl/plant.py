@@ -9,8 +9,8 @@ Model (per physics substep h, forces evaluated at the substep start):
 * motors: first-order lag to ``w_cmd = max(w_min, w_max sqrt(cmd))`` (exact discretisation),
   thrust ``b w^2`` along body -z, times the ground-effect factor (Cheeseman-Bennett,
   ``1 / (1 - (R / 4 z)^2)``, z = vertical height of the CoM above the surface below it, capped at
-  ``ground_effect_max``), rotor torques as documented in ``sitl.vehicle``, levers about the *true*
-  CoM (so a CoM offset makes equal thrusts roll the vehicle);
+  ``ground_effect_max``), rotor torques as documented in ``sitl.vehicle`` (layout '+' or 'x'),
+  levers about the *true* CoM (so a CoM offset makes equal thrusts roll the vehicle);
 * linear drag ``-D (v - v_air)`` in body axes, ``v_air`` = steady wind + gust; gravity; the paper's
   white-noise force/torque xi (``sitl.disturbances``);
 * contact: 9 points -- the 4 feet (``VehicleParams.gear_feet_frd_m``), the 4 rotor hubs and a
@@ -67,7 +67,7 @@ from sitl.dynamics import (
     rotmat_from_quat,
     rotmat_mul_t,
 )
-from sitl.sensors import DelayLine, SensorModel, SensorNoise
+from sitl.sensors import DelayLine, RangeFaults, RangefinderMount, SensorModel, SensorNoise, apply_range_faults
 from sitl.types import SensorFrame
 from sitl.vehicle import GRAVITY_M_S2, VehicleParams, paper_vehicle
 from sitl.world import SlopeWorld
@@ -101,6 +101,14 @@ class PlantConfig:
     landing_point_ne_m: tuple[float, float] = (0.0, 0.0)  # m, patch centre (north, east)
     patch_size_m: tuple[float, float] = (4.0, 4.0)  # m, patch extent (north, east)
     patch_down_offset_m: float = -0.5  # m, down coordinate of the plane at the landing point
+    # relief on the patch (issue 18), see sitl.world: a test scenario, not a measured surface
+    relief_kind: str = "none"  # "none" | "step" | "ridge" | "bump"
+    relief_height_m: float = 0.0  # m, step / ridge / bump height above the plane
+    relief_offset_m: float = 0.0  # m, edge / ridge line / bump centre from the landing point along the azimuth
+    relief_azimuth_deg: float = 90.0  # deg, from north towards east, across the edge / ridge
+    relief_width_m: float = 0.3  # m, ridge half-width / bump radius
+    roughness_amplitude_m: float = 0.0  # m, sinusoidal roughness amplitude on the patch
+    roughness_wavelength_m: float = 0.2  # m, its wavelength
     start: str = "hover"  # "hover" | "ground" | "slope"
     start_height_m: float = 1.0  # m, CoM height above the surface below (start "hover")
     start_yaw_rad: float = 0.0  # rad
@@ -117,9 +125,13 @@ class PlantConfig:
     range_max_m: float = 8.0  # m, rangefinder maximum range (NaN above)
     sensor_latency_s: float = 0.0  # s, age of the truth sense() reports
     range_offset_m: float = 0.0  # m, rangefinder calibration error added to every reading (before the limits)
+    # issue 18: more rangefinders (ids 1.., each its own DISTANCE_SENSOR) and faults of all of them;
+    # with either, Plant.last_ranges holds (id, reading) of every sensor after each sense()
+    extra_rangefinders: tuple[RangefinderMount, ...] = ()  # see sitl.sensors.RangefinderMount
+    range_faults: RangeFaults = field(default_factory=RangeFaults)  # default: no faults
     ground_effect: bool = True
     ground_effect_max: float = 1.25  # -, cap of the ground-effect thrust factor
-    friction_mu: float = 0.6  # -, Coulomb friction coefficient
+    friction_mu: float = 0.6  # -, Coulomb friction coefficient (feet on the surface; campaign condition friction_mu)
     contact_stiffness_n_m: float = 1.0e4  # N/m, per contact point (normal and tangential)
     contact_damping_ratio: float = 1.0  # -, of critical damping for m/4 per point
     tip_angle_deg: float = 60.0  # deg, tilt from the surface normal that counts as tipped
@@ -128,7 +140,7 @@ class PlantConfig:
     def __post_init__(self) -> None:
         if self.start not in START_MODES:
             raise ValueError(f"start: expected one of {START_MODES}, got {self.start!r}")
-        for name in ("start_height_m", "ground_effect_max", "contact_stiffness_n_m", "max_substep_s"):
+        for name in ("start_height_m", "ground_effect_max", "contact_stiffness_n_m", "max_substep_s", "friction_mu"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: expected finite > 0, got {v!r}")
@@ -143,7 +155,9 @@ class PlantConfig:
 
     def make_world(self) -> SlopeWorld:
         return SlopeWorld(self.slope_roll_deg, self.slope_pitch_deg, self.landing_point_ne_m,
-                          self.patch_size_m, self.patch_down_offset_m)
+                          self.patch_size_m, self.patch_down_offset_m, self.relief_kind,
+                          self.relief_height_m, self.relief_offset_m, self.relief_azimuth_deg,
+                          self.relief_width_m, self.roughness_amplitude_m, self.roughness_wavelength_m)
 
     def disturbance_config(self) -> DisturbanceConfig:
         on = self.disturbances
@@ -220,6 +234,7 @@ class Plant:
         rot = [(x - cx, y - cy) for (x, y, _z) in veh.rotor_pos_frd_m]
         self._tau_x_lever = tuple(-ry for (_rx, ry) in rot)  # tau_x = sum(-ry_i T_i)
         self._tau_y_lever = tuple(rx for (rx, _ry) in rot)  # tau_y = sum(rx_i T_i)
+        self._yaw_x = veh.layout == "x"  # reaction torques: '+' rotors 1, 3 CCW; 'x' rotors 1, 2 CCW
         pts = list(veh.gear_feet_frd_m) + [(x, y, z) for (x, y, z) in veh.rotor_pos_frd_m] + [_HULL_TOP_FRD_M]
         self._points = tuple((x - cx, y - cy, z - cz) for (x, y, z) in pts)
         self._reach = max(math.sqrt(x * x + y * y + z * z) for (x, y, z) in self._points) + _REACH_MARGIN_M
@@ -240,6 +255,9 @@ class Plant:
         self._gn, self._ge = w.plane_gradient
         self._gnorm = math.hypot(self._gn, self._ge)
         self._pn_up = w.plane_normal_ned
+        self._relief = w.has_relief  # non-planar patch: the generic (slow) surface queries
+        self._relief_top = (w.patch_down_offset_m - self._gnorm * math.hypot(self._hn, self._he)
+                            - abs(w.relief_height_m) - w.roughness_amplitude_m - self._gnorm * self._reach)
         self._cos_tip = math.cos(math.radians(cfg.tip_angle_deg))
         cp = cfg.contact_params()
         self._cp = (cp.stiffness_n_m, cp.damping_n_s_m, cp.tangential_stiffness_n_m,
@@ -256,6 +274,7 @@ class Plant:
                                     cfg.range_min_m, cfg.range_max_m)
         self._latency = cfg.sensor_latency_s
         self._delay = DelayLine(cfg.sensor_latency_s)
+        self._init_extra_rangefinders(cfg, veh, rng)
         # ---- state ----
         self.t_s = 0.0
         pos, q, motors = self._start_pose()
@@ -264,6 +283,26 @@ class Plant:
         self._reset_bookkeeping()
 
     # ------------------------------------------------------------------ setup helpers
+    def _init_extra_rangefinders(self, cfg: PlantConfig, veh: VehicleParams, rng: np.random.Generator) -> None:
+        extras = tuple(cfg.extra_rangefinders)
+        for m in extras:
+            if not isinstance(m, RangefinderMount):
+                raise ValueError(f"extra_rangefinders: expected RangefinderMount entries, got {m!r}")
+        ids = [m.sensor_id for m in extras]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"extra_rangefinders: sensor ids must be unique, got {ids}")
+        #: (sensor id, reading m) of every rangefinder after the last sense(); () without extras/faults
+        self.last_ranges: tuple[tuple[int, float], ...] = ()
+        self._multi = bool(extras) or cfg.range_faults.any
+        if not self._multi:
+            return
+        # a child generator: the plant's own stream (disturbances, sensor noise) is untouched
+        self._rng_rf = rng.spawn(1)[0]
+        cx, cy, cz = veh.com_offset_frd_m
+        self._rf_extra = tuple(((m.pos_frd_m[0] - cx, m.pos_frd_m[1] - cy, m.pos_frd_m[2] - cz), m.dir_frd,
+                                m.sensor_id) for m in extras)
+        self._rf_std = cfg.sensor_noise_std.range_std_m if cfg.sensor_noise else 0.0
+
     def _start_pose(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
         cfg, w = self.cfg, self.world
         yaw = cfg.start_yaw_rad
@@ -324,8 +363,9 @@ class Plant:
             nvec = (0.0, 0.0, -1.0)
             s = (north, east, 0.0)
         else:
-            nvec = w.plane_normal_ned
-            s = (north, east, w.plane_down(north, east))
+            nvec = tuple(float(v) for v in w.surface_normal(north, east)) if w.has_relief \
+                else w.plane_normal_ned
+            s = (north, east, w.patch_down(north, east))
         roll, pitch, yaw = aligned_euler_from_normal(nvec, yaw_rad)
         q = quat_from_euler(roll, pitch, yaw)
         foot_drop = max(p[2] for p in self._points[:4])  # lowest foot below the CoM along body z
@@ -484,7 +524,10 @@ class Plant:
         reach = self._reach
         on_plane = False
         bn, be = self._bp_n, self._bp_e
-        if -bn <= dn <= bn and -be <= de <= be:
+        if self._relief:
+            sd, _nn, _ne, _nd, on_plane = self.world.surface_at(pn, pe)
+            top = min(0.0, self._relief_top)
+        elif -bn <= dn <= bn and -be <= de <= be:
             plane = self._d0 + self._gn * dn + self._ge * de
             top = plane - self._gnorm * reach
             if top > 0.0:
@@ -514,7 +557,7 @@ class Plant:
         ly0, ly1, ly2, ly3 = self._tau_y_lever
         tx += kt * (lx0 * s0 + lx1 * s1 + lx2 * s2 + lx3 * s3)
         ty += kt * (ly0 * s0 + ly1 * s1 + ly2 * s2 + ly3 * s3)
-        tz += self._kq * (s0 + s2 - s1 - s3)
+        tz += self._kq * ((s0 + s1 - s2 - s3) if self._yaw_x else (s0 + s2 - s1 - s3))
         # aerodynamic drag on the air-relative velocity + thrust -> NED force
         rn, re, rd = vn - an, ve - ae, vd - ad
         dx, dy, dz = self._drag
@@ -557,6 +600,8 @@ class Plant:
 
     def _surface_at(self, north: float, east: float) -> tuple[float, float, float, float, bool]:
         """(surface down, nN, nE, nD, on_plane) at a horizontal position."""
+        if self._relief:
+            return self.world.surface_at(north, east)
         dn = north - self._n0
         de = east - self._e0
         if -self._hn <= dn <= self._hn and -self._he <= de <= self._he:
@@ -578,6 +623,7 @@ class Plant:
         first_new = -1
         n0, e0, d0, hn, he, gn, ge = self._n0, self._e0, self._d0, self._hn, self._he, self._gn, self._ge
         pnn, pne, pnd = self._pn_up
+        relief = self._relief
         for i, (bx, by, bz) in enumerate(self._points):
             od = r31 * bx + r32 * by + r33 * bz
             if pd + od < top:  # above every surface nearby
@@ -588,15 +634,19 @@ class Plant:
             on = r11 * bx + r12 * by + r13 * bz
             oe = r21 * bx + r22 * by + r23 * bz
             fpn, fpe, fpd = pn + on, pe + oe, pd + od
-            # surface under the point (inline of _surface_at)
-            dn, de = fpn - n0, fpe - e0
-            sp = d0 + gn * dn + ge * de if -hn <= dn <= hn and -he <= de <= he else 0.0
-            if sp < 0.0:  # on the plane (0.0 outside the patch: the ground)
-                nn, ne, nd = pnn, pne, pnd
+            if relief:
+                sp, nn, ne, nd, _onp = self.world.surface_at(fpn, fpe)
                 pen = -nd * (fpd - sp)
             else:
-                nn, ne, nd = 0.0, 0.0, -1.0
-                pen = fpd
+                # surface under the point (inline of _surface_at)
+                dn, de = fpn - n0, fpe - e0
+                sp = d0 + gn * dn + ge * de if -hn <= dn <= hn and -he <= de <= he else 0.0
+                if sp < 0.0:  # on the plane (0.0 outside the patch: the ground)
+                    nn, ne, nd = pnn, pne, pnd
+                    pen = -nd * (fpd - sp)
+                else:
+                    nn, ne, nd = 0.0, 0.0, -1.0
+                    pen = fpd
             if pen <= 0.0 or pen > _MAX_PENETRATION_M:
                 # not touching, or deep inside: it came in through a (non-solid) block side wall
                 if contact[i]:
@@ -636,7 +686,9 @@ class Plant:
                 _sd, nn, ne, nd, _o = self._surface_at(pn, pe)
                 self._all_legs_n = (nn, ne, nd)
             if not self._tipped:
-                if com_on_plane:
+                if relief:
+                    _sd, nn, ne, nd, _o = self.world.surface_at(pn, pe)
+                elif com_on_plane:
                     nn, ne, nd = self._pn_up
                 else:
                     nn, ne, nd = 0.0, 0.0, -1.0
@@ -745,4 +797,32 @@ class Plant:
         oe = pe + r21 * bx + r22 * by + r23 * bz
         od = pd + r31 * bx + r32 * by + r33 * bz
         rng_true = self.world._raycast(on, oe, od, r13, r23, r33) + self.cfg.range_offset_m
-        return self._sensors.values(snap, rng_true, r)
+        out = self._sensors.values(snap, rng_true, r)
+        if self._multi:
+            out = out[:6] + (self._extra_ranges(pn, pe, pd, r, out[6]),)
+        return out
+
+    def _extra_ranges(self, pn: float, pe: float, pd: float, r: tuple[float, ...], primary: float) -> float:
+        """Readings of the extra rangefinders (and faults of all): sets ``last_ranges``, returns
+        the primary's reading after its faults."""
+        r11, r12, r13, r21, r22, r23, r31, r32, r33 = r
+        cfg = self.cfg
+        lo, hi = cfg.range_min_m, cfg.range_max_m
+        faults = cfg.range_faults
+        g = self._rng_rf
+        readings = [(0, primary)]
+        for (bx, by, bz), (ux, uy, uz), sid in self._rf_extra:
+            dn = r11 * ux + r12 * uy + r13 * uz
+            de = r21 * ux + r22 * uy + r23 * uz
+            dd = r31 * ux + r32 * uy + r33 * uz
+            t = self.world._raycast(pn + r11 * bx + r12 * by + r13 * bz, pe + r21 * bx + r22 * by + r23 * bz,
+                                    pd + r31 * bx + r32 * by + r33 * bz, dn, de, dd) + cfg.range_offset_m
+            if math.isfinite(t) and self._rf_std > 0.0:
+                t += self._rf_std * float(g.standard_normal())
+            readings.append((sid, t if lo <= t <= hi else math.nan))
+        if faults.any:
+            u = g.random((len(readings), 2)).tolist()
+            readings = [(sid, apply_range_faults(v, faults, (a, b), lo, hi))
+                        for (sid, v), (a, b) in zip(readings, u)]
+        self.last_ranges = tuple(readings)
+        return readings[0][1]

@@ -1,17 +1,21 @@
 """companion campaign: a Monte Carlo landing campaign on the lockstep SITL, scaled out on Dask.
 
 Each run is one lockstep landing (``companion demo``'s path: real MAVLink bytes, the PX4-like SITL)
-with conditions drawn from the envelope (a TOML file; the shipped defaults: slope roll and pitch
-0-30 deg, mass / inertia +-20 %, thrust coefficient +-15 %, CoM offset up to 10 mm, wind 0-3 m/s
-with gusts, sensor noise x0.5-2, latency 0-30 ms, start height 0.7-1.5 m, attitude / rate kick at
-t0, yaw misalignment +-15 deg), seeded from (--seed, run index): the same seed gives the same
+with conditions drawn from the envelope (a TOML file; the shipped defaults: slope inclination
+0-25 deg towards any azimuth, foot friction mu 0.5-0.9, mass / inertia +-20 %, thrust coefficient
++-15 %, CoM offset up to 10 mm, wind 0-3 m/s with gusts, sensor noise x0.5-2, latency 0-40 ms to PX4
+and 0-20 ms back, start height 0.7-1.5 m, attitude / rate kick at t0, yaw misalignment +-15 deg;
+--envelope stress: inclination to 35 deg, mu 0.4-1.0, latency to 60 ms, for finding the edge),
+seeded from (--seed, run index): the same seed gives the same
 conditions and the same landings. Success is judged on the SITL's ground truth
 (harness.campaign.success).
 
 Writes to --out: runs.csv (one row per run: seed, conditions, verdict, metrics, replay command),
-summary.json / summary.md (success rate with Wilson and Clopper-Pearson intervals, p50/p95/p99 of
+summary.json / summary.md (success rate with Wilson and Clopper-Pearson intervals and the one-sided
+Wilson lower bound, first-attempt success (no go-around) separately, p50/p95/p99 of
 every metric, where in the envelope it fails, the worst runs with the command replaying each),
-PNG plots, and the envelope(s) used. --sweep KEY=V1,V2,... runs the same seeds once per value
+PNG plots (edge_maps.png: success over inclination x latency and inclination x friction, with the
+friction angle atan(mu) drawn), and the envelope(s) used. --sweep KEY=V1,V2,... runs the same seeds once per value
 (a condition of the envelope, "rc", or any config key such as controller.rc_f_roll) and compares
 them pairwise. --replay SEED:INDEX re-runs one landing here, bit for bit.
 
@@ -38,7 +42,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from companion.config import AppConfig, load_config, parse_override
+from companion.config import AppConfig, parse_override
 from companion.errors import CompanionError, ConfigError
 from harness.campaign.engine import ClusterSpec, EngineError, n_workers_of, open_client, run_tasks
 from harness.campaign.envelope import (
@@ -57,7 +61,7 @@ from harness.campaign.report import (
     write_parquet,
     write_plots,
 )
-from harness.campaign.run import LandingSpec, RunTask, parse_campaign_run, replay_campaign_run
+from harness.campaign.run import LandingSpec, RunTask, campaign_config, parse_campaign_run, replay_campaign_run
 from harness.metrics import demo_table, json_safe
 
 log = logging.getLogger(__name__)
@@ -73,7 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--first-index", type=int, default=0,
                     help="run indices are FIRST..FIRST+RUNS-1 (extend or split a campaign; default 0)")
     ap.add_argument("--out", metavar="DIR", help="output directory (created)")
-    ap.add_argument("--envelope", metavar="FILE", help="envelope TOML (default: the shipped one)")
+    ap.add_argument("--envelope", metavar="FILE|NAME",
+                    help="envelope TOML, or a shipped one by name: default, stress (default: default)")
     ap.add_argument("--workers", type=int, default=2, help="LocalCluster worker processes (default 2)")
     ap.add_argument("--scheduler", metavar="ADDRESS",
                     help="use a running Dask cluster, e.g. tcp://host:8786, instead of a LocalCluster")
@@ -133,8 +138,7 @@ def build_variants(args: argparse.Namespace, out: Path) -> tuple[list[Variant], 
     """The sweep's variants (validated: every config is loaded here, before any run)."""
     envelope = load_envelope(args.envelope)
     user_sets = tuple(args.set)
-    overrides = dict(parse_override(s) for s in user_sets)
-    base_cfg = load_config(args.config, overrides)
+    base_cfg = campaign_config(envelope, args.config, user_sets)
     rc = not args.no_rc
     base_file = out / "envelope.toml"
     if not args.sweep:
@@ -163,7 +167,7 @@ def build_variants(args: argparse.Namespace, out: Path) -> tuple[list[Variant], 
             variants.append(Variant(label, _bool(v), envelope, base_cfg, _bool(v), user_sets, base_file))
         else:
             k, val = parse_override(label)
-            cfg = load_config(args.config, {**overrides, k: val})
+            cfg = campaign_config(envelope, args.config, user_sets, {k: val})
             variants.append(Variant(label, val, envelope, cfg, rc, user_sets + (label,), base_file))
     return variants, key
 
@@ -194,8 +198,7 @@ def _replay(args: argparse.Namespace) -> int:
     changed = code_changed_since(load_envelope(args.envelope))
     if changed:
         print(f"companion campaign --replay: warning: {changed}", file=sys.stderr)
-    overrides = dict(parse_override(s) for s in args.set)
-    cfg = load_config(args.config, overrides)
+    cfg = campaign_config(load_envelope(args.envelope), args.config, args.set)
     rec: Any = NullRecorder()
     if args.log:
         from companion.recording.mcap_recorder import McapRecorder
@@ -205,7 +208,9 @@ def _replay(args: argparse.Namespace) -> int:
     finally:
         rec.close()
     c = sample_conditions(seed, index, load_envelope(args.envelope))
-    print(f"campaign run {seed}:{index}: slope {c.slope_roll_deg:.2f}° roll / {c.slope_pitch_deg:.2f}° pitch, "
+    print(f"campaign run {seed}:{index}: slope {c.slope_inclination_deg:.2f}° falling towards "
+          f"{c.slope_azimuth_deg:.0f}° ({c.slope_roll_deg:.2f}° roll / {c.slope_pitch_deg:.2f}° pitch), "
+          f"friction mu {c.friction_mu:.2f}, "
           f"from {c.start_height_m:.2f} m, mass x{c.mass_factor:.3f}, thrust coeff x{c.thrust_coeff_factor:.3f}, "
           f"CoM offset {1e3 * c.com_offset_m:.1f} mm, wind {c.wind_speed_m_s:.2f} m/s, latency {c.latency_ms:.1f} ms")
     print(demo_table([(f"run {index}", res.metrics)]))
@@ -237,8 +242,9 @@ def _campaign(args: argparse.Namespace) -> int:
     for v in variants:
         v.envelope_file.write_text(dataclasses.replace(v.envelope, code_fingerprint=fingerprint).to_toml())
     indices = range(args.first_index, args.first_index + args.runs)
+    vehicles = {v.label: v.envelope.vehicle_file() for v in variants}
     tasks = [RunTask(LandingSpec(args.seed, i, sample_conditions(args.seed, i, v.envelope), v.envelope.max_sim_s,
-                                 v.rc), v.cfg, v.label, args.timeout_s)
+                                 v.rc, vehicles[v.label]), v.cfg, v.label, args.timeout_s)
              for v in variants for i in indices]
     by_label = {v.label: v for v in variants}
     t_start = time.perf_counter()

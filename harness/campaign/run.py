@@ -6,13 +6,17 @@ one), with the wall-clock timeout around the landing.
 
 How the conditions enter the simulation (:meth:`LandingSpec.build_sim`):
 
-* slope roll/pitch -> the SITL world *and* the companion's ``[slope]`` config (the companion is
-  told the slope, as in the paper);
+* slope (inclination + fall-line azimuth, as the equivalent roll/pitch) -> the SITL world *and*
+  the companion's ``[slope]`` config (the companion is told the slope, as in the paper);
+* friction coefficient -> the plant's foot-surface contact model (``PlantConfig.friction_mu``);
 * mass / inertia / thrust-coefficient factors and the CoM offset -> the plant's *true*
   :class:`sitl.vehicle.VehicleParams`; the companion and PX4's allocator keep the nominal one;
 * wind speed/direction (horizontal, steady) and gust std -> the plant's disturbances;
 * noise scale -> every sensor-noise std and the force/torque noise xi (0 turns them off);
-* latency -> ``SimConfig.latency_ms`` (companion -> PX4);
+* latency -> ``SimConfig.latency_ms`` (companion -> PX4), telemetry latency ->
+  ``SimConfig.telemetry_latency_ms`` (PX4 -> companion);
+* the envelope's ``[run] vehicle`` -> the nominal airframe the factors multiply, its PX4 parameters,
+  and the companion's spec-sheet configuration (:func:`campaign_config`);
 * start height and yaw misalignment -> the hover start the companion takes over from;
 * start attitude / rate kick -> added to the true attitude (roll, pitch) and body rates at the
   first physics step after the landing starts (``t0``), so the landing begins perturbed.
@@ -30,7 +34,7 @@ import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 from companion.config import AppConfig, SlopeConfig
 from harness.campaign.envelope import (
@@ -65,6 +69,7 @@ class LandingSpec:
     conditions: Conditions
     max_sim_s: float = 40.0        # s, simulated-time limit
     rc: bool = True                # robust compensator on
+    vehicle: Any = None            # sitl.vehicle_file.VehicleFile of the envelope's [run] vehicle (None: paper)
 
     # ------------------------------------------------------------------ views
     def app_overrides(self) -> dict[str, Any]:
@@ -83,7 +88,8 @@ class LandingSpec:
         return DemoOptions(slope_roll_deg=c.slope_roll_deg, slope_pitch_deg=c.slope_pitch_deg,
                            height_m=c.start_height_m, seed=c.sim_seed, rc=self.rc, mismatch="none",
                            wind_m_s=c.wind_speed_m_s, gust_m_s=c.gust_std_m_s, latency_ms=c.latency_ms,
-                           noise=c.noise_scale > 0.0, max_sim_s=self.max_sim_s)
+                           noise=c.noise_scale > 0.0, max_sim_s=self.max_sim_s, vehicle=self.vehicle,
+                           telemetry_latency_ms=c.telemetry_latency_ms)
 
     def true_vehicle(self, nominal):
         """The plant's real airframe: ``nominal`` with the mismatch factors and the CoM offset."""
@@ -103,7 +109,7 @@ class LandingSpec:
         from sitl.vehicle import paper_vehicle
 
         c = self.conditions
-        nominal = paper_vehicle()
+        nominal = paper_vehicle() if self.vehicle is None else self.vehicle.vehicle
         base = PlantConfig()
         s = c.noise_scale
         noise = SensorNoise(**{f.name: getattr(base.sensor_noise_std, f.name) * s
@@ -111,7 +117,8 @@ class LandingSpec:
         w = math.radians(c.wind_dir_deg)
         return PlantConfig(
             nominal=nominal, true=self.true_vehicle(nominal),
-            slope_roll_deg=c.slope_roll_deg, slope_pitch_deg=c.slope_pitch_deg, start="hover",
+            slope_roll_deg=c.slope_roll_deg, slope_pitch_deg=c.slope_pitch_deg, friction_mu=c.friction_mu,
+            start="hover",
             start_height_m=c.start_height_m, start_yaw_rad=math.radians(c.yaw_misalignment_deg),
             wind_ned_m_s=(c.wind_speed_m_s * math.cos(w), c.wind_speed_m_s * math.sin(w), 0.0),
             gust_std_m_s=c.gust_std_m_s, xi_force_std_n=base.xi_force_std_n * s,
@@ -120,8 +127,10 @@ class LandingSpec:
     def build_sim(self, param_overrides: dict[str, float] | None = None):
         from sitl.sim import SimConfig, Simulation
         c = self.conditions
+        overrides = dict(self.vehicle.px4_params) if self.vehicle is not None else {}
+        overrides.update(param_overrides or {})
         return Simulation(SimConfig(plant=self.plant_config(), seed=c.sim_seed, latency_ms=c.latency_ms,
-                                    param_overrides=dict(param_overrides or {})))
+                                    telemetry_latency_ms=c.telemetry_latency_ms, param_overrides=overrides))
 
     def kick(self) -> "StartKick":
         c = self.conditions
@@ -193,8 +202,28 @@ def demo_options_for(seed: int, index: int, envelope: Envelope | str | Path | No
     """
     check_seed_index(seed, index)
     env = _envelope(envelope)
-    spec = LandingSpec(seed, index, sample_conditions(seed, index, env), env.max_sim_s, rc)
+    spec = LandingSpec(seed, index, sample_conditions(seed, index, env), env.max_sim_s, rc, env.vehicle_file())
     return spec.app_overrides(), spec
+
+
+def campaign_config(envelope: Envelope, config: str | None, sets: Iterable[str] = (),
+                    extra: dict[str, Any] | None = None) -> AppConfig:
+    """The companion's configuration of a campaign: ``--config`` and ``--set`` (then ``extra``), over
+    the spec-sheet values of the envelope's ``[run] vehicle`` if it has one (:mod:`harness.vehicles`).
+
+    Raises
+    ------
+    ConfigError
+        A bad file, override or vehicle.
+    """
+    from companion.config import load_config, parse_override
+    overrides = dict(parse_override(s) for s in sets)
+    overrides.update(extra or {})
+    vf = envelope.vehicle_file()
+    if vf is not None:
+        from harness.vehicles import layered_overrides
+        overrides = layered_overrides(vf, config, overrides)
+    return load_config(config, overrides)
 
 
 def replay_campaign_run(seed: int, index: int, envelope: Envelope | str | Path | None, cfg: AppConfig, *,
@@ -359,7 +388,7 @@ def base_row(task: RunTask) -> dict[str, Any]:
     row: dict[str, Any] = {"campaign_seed": spec.campaign_seed, "index": spec.index,
                            "variant": task.variant, "rc": spec.rc}
     row.update(spec.conditions.as_dict())
-    row["slope_inclination_deg"] = spec.conditions.slope_inclination_deg
+    row["friction_angle_deg"] = spec.conditions.friction_angle_deg
     return row
 
 
