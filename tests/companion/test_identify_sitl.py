@@ -1,7 +1,8 @@
 """`companion identify` against the lockstep SITL through real MAVLink bytes, against the
 simulated vehicle's truth (issue 16's targets: hover thrust within 1 %, rate-loop lag within
 10 %, latency within 2 ms, rest height within 5 mm), on the nominal vehicle from the ground and on
-a different true vehicle (heavier, stronger rotors, slower motors, more inertia, 20 ms latency)
+a different true vehicle (heavier, stronger rotors, slower motors, more inertia, 15 ms up + 5 ms
+down latency)
 from a hover; and the bound failsafe (Hold, refused).
 
 Rate-loop truth (``harness.identify_truth``): the noise-free SITL driven straight through its
@@ -84,7 +85,9 @@ def test_identify_nominal_vehicle_from_the_ground_meets_the_targets(tmp_path):
 def test_identify_other_vehicle_and_latency_from_a_hover_meets_the_targets():
     nom, true = _other_vehicle()
     plant = PlantConfig(nominal=nom, true=true, start="hover", start_height_m=1.5)
-    sim = Simulation(SimConfig(plant=plant, seed=1, latency_ms=20.0, params_file=PARAMS))
+    # 15 ms up, 5 ms down: identify measures the round trip (the split is not observable)
+    sim = Simulation(SimConfig(plant=plant, seed=1, latency_ms=15.0, telemetry_latency_ms=5.0,
+                               params_file=PARAMS))
     cfg = load_config(None, {"slope.roll_deg": 0.0})
     run = asyncio.run(run_identify_lockstep(cfg, sim, takeover=True))
     assert run.mission.ok, run.mission.reason
