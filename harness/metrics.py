@@ -39,8 +39,8 @@ def compute_metrics(mres: MissionResult, truth: dict[str, Any], tr: dict[str, np
         "sim_s": sim_s, "wall_s": wall_s, "rtf": sim_s / wall_s if wall_s > 0 else nan,
         "loop_ticks": mres.loop.ticks, "loop_missed_ticks": mres.loop.missed,
         "estimator_rejected": sum(mres.rejected.values()),
-        "latency_estimate_ms": None if mres.latency_estimate_s is None else mres.latency_estimate_s * 1e3,
-        "latency_used_ms": None if mres.latency_used_s is None else mres.latency_used_s * 1e3,
+        "latency_estimate_ms": None if mres.latency_estimate_s is None else float(mres.latency_estimate_s) * 1e3,
+        "latency_used_ms": None if mres.latency_used_s is None else float(mres.latency_used_s) * 1e3,
     }
     t = tr.get("t", np.zeros(0))
     if mres.t0_s is not None and mres.tf_s is not None and t.size:

@@ -60,7 +60,7 @@ def _cell(v: Any) -> Any:
     if isinstance(v, float) and not math.isfinite(v):
         return "nan" if v != v else ("inf" if v > 0 else "-inf")
     if isinstance(v, float):
-        return repr(v)   # round-trips exactly
+        return repr(float(v))   # round-trips exactly (float(): numpy 2 scalars repr as np.float64(...))
     return v
 
 

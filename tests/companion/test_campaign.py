@@ -379,3 +379,14 @@ def test_report_on_synthetic_rows_without_any_touchdown(tmp_path):
     assert "histograms.png" in files and all((tmp_path / f).stat().st_size > 0 for f in files)
     cols = write_csv(rows, tmp_path / "runs.csv")
     assert cols[-1] == "replay" and cols[:3] == ["campaign_seed", "index", "variant"]
+
+
+def test_csv_cells_of_numpy_floats_are_plain_reprs():
+    """numpy 2 scalars (a float subclass) repr as ``np.float64(...)``: the CSV must still read back."""
+    import numpy as np
+
+    from harness.campaign.report import _cell
+
+    assert _cell(np.float64(51.7272366555578)) == "51.7272366555578"
+    assert float(_cell(np.float64(0.1) + 0.2)) == 0.1 + 0.2
+    assert _cell(np.float64("nan")) == "nan"
