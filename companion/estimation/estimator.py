@@ -6,12 +6,19 @@ The slope is a plane with a known unit normal ``n`` (pointing up, out of the sur
 coordinates) and an unknown offset ``c`` (the plane is ``{x : n·x = c}``). Each valid
 rangefinder sample measures along the body +z axis from its mount point ``p_r`` (FRD, relative to
 the CoM): the hit point is ``h = p + R (p_r + r e_z)``, so ``c_meas = n·h``. ``c`` is constant for a
-fixed surface, so we low-pass it (first order, time constant ``plane_tau_s``); it also absorbs a
-slow drift of the EKF's vertical position. Between range samples the height comes from the EKF
-position at its full rate:
+fixed surface in a true frame, but it is measured in the EKF's frame, and the EKF's vertical
+position drifts: on PX4 SIH (full missions from the ground) it ran 0.09-0.12 m/s off the ground
+truth through the last 1.3 s of the landing (``companion report --ulog``; tests/px4/README.md). A
+first-order low-pass of ``c`` lags such a ramp by ``rate x tau`` (3.5 cm at 0.3 s) and the height
+filter, fed the EKF's velocity, followed the drift by another ~5 cm: the estimate sat 7-10 cm below
+the rangefinder at touchdown height and the thrust was cut in the air. So ``c`` is tracked with its
+rate ``c_dot`` (a critically damped second-order tracker, natural frequency ``1 / plane_tau_s``: no
+steady lag on a ramp); ``c_dot`` is reset to 0 across a range gap of more than ``PLANE_RATE_GAP_S``
+and extrapolated at most ``PLANE_EXTRAPOLATE_S``. Between range samples the height comes from the
+EKF position at its full rate:
 
-    height = (c - n·p) / (n·e_down)           (vertical CoM-to-plane distance, metres)
-    vz_up  = -(n·v) / (n·e_down)              (d(height)/dt, positive up)
+    height = (c + c_dot (t - t_c) - n·p) / (n·e_down)     (vertical CoM-to-plane distance, metres)
+    vz_up  = (c_dot - n·v) / (n·e_down)                   (d(height)/dt, positive up)
 
 The EKF's position and velocity arrive noisy; the height and its rate are therefore the state of a
 two-state Kalman filter ``(height, d height/dt)`` on PX4's clock, predicted with the IMU's
@@ -40,6 +47,14 @@ from companion.types import (AttitudeSample, DistanceSample, ImuSample, LocalPos
                              StateEstimate, VehicleStatus)
 
 
+#: a range gap longer than this (s, PX4's clock: 10 samples of the 50 Hz DISTANCE_SENSOR) resets the
+#: plane rate: a drift rate measured before the gap is not extrapolated across it
+PLANE_RATE_GAP_S = 0.2
+#: the plane offset is extrapolated with its rate at most this far past the newest range sample (s;
+#: 5 range periods): a lost rangefinder freezes the plane instead of ramping it away
+PLANE_EXTRAPOLATE_S = 0.1
+
+
 def slope_normal_ned(slope_roll_rad: float, slope_pitch_rad: float) -> tuple[float, float, float]:
     """Upward unit normal of a slope, NED.
 
@@ -63,12 +78,24 @@ def euler_to_dcm(roll: float, pitch: float, yaw: float) -> tuple[tuple[float, fl
             (-sp, sr * cp, cr * cp))
 
 
+def plane_track(c: float, c_rate: float, c_meas: float, dt: float, tau_s: float) -> tuple[float, float]:
+    """One step of the plane-offset tracker: ``(c, c_rate)`` after a measurement ``c_meas`` that
+    came ``dt`` seconds after the previous one. Critically damped second order, natural frequency
+    ``w = 1 / tau_s``: ``c' = c_rate + 2 w r``, ``c_rate' = w^2 r`` with ``r = c_meas - c``
+    (predicted to now), Euler steps; a constant-rate drift is followed without lag, a step settles
+    within ~``5 tau_s``. Gains clipped at 1 for a long ``dt``."""
+    w = 1.0 / tau_s
+    c_pred = c + c_rate * dt
+    r = c_meas - c_pred
+    return c_pred + min(1.0, 2.0 * w * dt) * r, c_rate + min(1.0 / max(dt, 1e-9), w * w * dt) * r
+
+
 @dataclass(frozen=True, slots=True)
 class EstimatorConfig:
     slope_roll_rad: float = 0.0
     slope_pitch_rad: float = 0.0
     rangefinder_pos_frd_m: tuple[float, float, float] = (0.0, 0.0, 0.05)
-    plane_tau_s: float = 0.3          # low-pass of the plane offset from the rangefinder
+    plane_tau_s: float = 0.3          # plane-offset tracker: 1 / natural frequency (s)
     landing_point_ned_m: tuple[float, float] | None = None   # None: set by the mission at takeover
     max_attitude_age_s: float = 0.05  # staleness limits on PX4's clock, relative to the newest sample
     max_position_age_s: float = 0.2
@@ -103,6 +130,8 @@ class Estimator:
     rng: DistanceSample | None = None
     imu: ImuSample | None = None
     plane_c: float | None = None
+    plane_c_rate: float = 0.0         # d(plane_c)/dt (m/s): the EKF's vertical drift against the ground
+    plane_c_t: float = math.nan       # PX4 time of plane_c (the newest fused range sample)
     landing_point_ne: tuple[float, float] | None = None
     rejected: Counter = field(default_factory=Counter)
     accepted: Counter = field(default_factory=Counter)
@@ -129,6 +158,7 @@ class Estimator:
     def set_slope(self, roll_rad: float, pitch_rad: float) -> None:
         self._n = slope_normal_ned(roll_rad, pitch_rad)
         self.plane_c = None
+        self.plane_c_rate, self.plane_c_t = 0.0, math.nan
 
     # ------------------------------------------------------------------ inputs
     def _reject(self, reason: str) -> bool:
@@ -198,12 +228,24 @@ class Estimator:
         n = self._n
         c_meas = n[0] * h[0] + n[1] * h[1] + n[2] * h[2]
         if self.plane_c is None:
-            self.plane_c = c_meas
+            self.plane_c, self.plane_c_rate, self.plane_c_t = c_meas, 0.0, s.t_boot_s
             self._kf_position(self.pos)   # start the height filter from the position we have
-        else:
-            dt = 0.1 if prev_t is None else s.t_boot_s - prev_t
-            a = min(1.0, dt / self.cfg.plane_tau_s)
-            self.plane_c += a * (c_meas - self.plane_c)
+            return
+        dt = 0.1 if prev_t is None else s.t_boot_s - prev_t
+        if dt > PLANE_RATE_GAP_S:
+            self.plane_c_rate = 0.0
+        self.plane_c, self.plane_c_rate = plane_track(self.plane_c, self.plane_c_rate, c_meas, dt,
+                                                      self.cfg.plane_tau_s)
+        self.plane_c_t = s.t_boot_s
+
+    def plane_at(self, t_boot_s: float) -> float:
+        """The plane offset at PX4 time ``t_boot_s``: ``c`` extrapolated with its rate, at most
+        :data:`PLANE_EXTRAPOLATE_S` past the newest range sample (never back before it)."""
+        assert self.plane_c is not None
+        dt = t_boot_s - self.plane_c_t
+        if not math.isfinite(dt):
+            return self.plane_c
+        return self.plane_c + self.plane_c_rate * min(max(dt, 0.0), PLANE_EXTRAPOLATE_S)
 
     # ------------------------------------------------------------ height filter
     def _imu_accel(self, s: ImuSample) -> None:
@@ -221,8 +263,8 @@ class Estimator:
             return
         n = self._n
         p, v = s.pos_ned_m, s.vel_ned_m_s
-        h_meas = (self.plane_c - (n[0] * p[0] + n[1] * p[1] + n[2] * p[2])) / n[2]
-        v_meas = -(n[0] * v[0] + n[1] * v[1] + n[2] * v[2]) / n[2]
+        h_meas = (self.plane_at(s.t_boot_s) - (n[0] * p[0] + n[1] * p[1] + n[2] * p[2])) / n[2]
+        v_meas = (self.plane_c_rate - (n[0] * v[0] + n[1] * v[1] + n[2] * v[2])) / n[2]
         self._track_impulse(s.t_boot_s, v_meas)
         cfg = self.cfg
         if self.kf_t is None or not math.isfinite(self.kf_h):
