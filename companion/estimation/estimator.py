@@ -13,8 +13,8 @@ first-order low-pass of ``c`` lags such a ramp by ``rate x tau`` (3.5 cm at 0.3 
 filter, fed the EKF's velocity, followed the drift by another ~5 cm: the estimate sat 7-10 cm below
 the rangefinder at touchdown height and the thrust was cut in the air. So ``c`` is tracked with its
 rate ``c_dot`` (a critically damped second-order tracker, natural frequency ``1 / plane_tau_s``: no
-steady lag on a ramp); ``c_dot`` is reset to 0 across a range gap of more than ``PLANE_RATE_GAP_S``
-and extrapolated at most ``PLANE_EXTRAPOLATE_S``. Between range samples the height comes from the
+steady lag on a ramp); after a range gap of more than ``PLANE_RATE_GAP_S`` ``c`` is re-seeded and ``c_dot``
+restarts from 0; ``c_dot`` is extrapolated at most ``PLANE_EXTRAPOLATE_S``. Between range samples the height comes from the
 EKF position at its full rate:
 
     height = (c + c_dot (t - t_c) - n·p) / (n·e_down)     (vertical CoM-to-plane distance, metres)
@@ -232,10 +232,12 @@ class Estimator:
             self._kf_position(self.pos)   # start the height filter from the position we have
             return
         dt = 0.1 if prev_t is None else s.t_boot_s - prev_t
-        if dt > PLANE_RATE_GAP_S:
+        if dt > PLANE_RATE_GAP_S:   # after a gap: the offset only, the rate restarts from 0
+            self.plane_c += min(1.0, 2.0 * dt / self.cfg.plane_tau_s) * (c_meas - self.plane_c)
             self.plane_c_rate = 0.0
-        self.plane_c, self.plane_c_rate = plane_track(self.plane_c, self.plane_c_rate, c_meas, dt,
-                                                      self.cfg.plane_tau_s)
+        else:
+            self.plane_c, self.plane_c_rate = plane_track(self.plane_c, self.plane_c_rate, c_meas, dt,
+                                                          self.cfg.plane_tau_s)
         self.plane_c_t = s.t_boot_s
 
     def plane_at(self, t_boot_s: float) -> float:

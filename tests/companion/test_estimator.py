@@ -107,3 +107,59 @@ def test_distance_sensor_below_min_from_mavlink():
     m.current_distance = 900
     s = distance_from(m)
     assert math.isnan(s.distance_m) and not s.below_min
+
+
+def _drifting_descent(est, drift_m_s, t_end=4.0, range_until=None):
+    """A 4 s descent (1.30 -> 0.05 m, cosine profile, at rest at the end) as PX4 SIH reported it in
+    the full MAVSDK missions: EKF position and velocity running ``drift_m_s`` downward off the truth
+    (measured 0.09-0.12 m/s over the last 1.3 s, ``companion report --ulog``), LOCAL_POSITION_NED at
+    100 Hz, HIGHRES_IMU (true acceleration) and DISTANCE_SENSOR (true range, PX4's whole
+    centimetres) at 50 Hz. Returns ``[(t, truth height, estimated height)]`` at each position sample."""
+    from companion.types import ImuSample
+    w = math.pi / 4.0
+    rows = []
+    for k in range(int(t_end / 0.01) + 1):
+        t = 0.01 * k
+        h = 0.05 + 0.625 * (1 + math.cos(w * t))
+        v = -0.625 * w * math.sin(w * t)
+        a = -0.625 * w * w * math.cos(w * t)
+        est.update(AttitudeSample(t, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        if k % 2 == 0:
+            est.update(ImuSample(t, (0.0, 0.0, -9.80665 - a), (0.0, 0.0, 0.0)))
+            if range_until is None or t <= range_until:
+                est.update(DistanceSample(t, math.floor(h * 100.0) / 100.0, 0.0, 100.0))
+        est.update(LocalPositionSample(t, (0.0, 0.0, -h + drift_m_s * t), (0.0, 0.0, -v + drift_m_s)))
+        e = est.estimate()
+        if e is not None:
+            rows.append((t, h, e.height_m))
+    return rows
+
+
+@pytest.mark.parametrize("drift_m_s", [0.0, 0.12, -0.12])
+def test_an_ekf_drifting_against_the_ground_does_not_pull_the_height_below_the_rangefinder(drift_m_s):
+    """PX4 SIH, 3 of 3 full missions with --backend mavsdk: the EKF's z drifted 0.09-0.12 m/s off
+    the truth; a first-order plane offset (tau 0.3 s) plus the KF fed the EKF's velocity put the
+    height 7-10 cm under the truth at touchdown height, contact was declared in the air and the
+    vehicle hit at 0.91-1.17 m/s. With the plane rate tracked the error stays within the
+    rangefinder's centimetre (it truncates: up to 1 cm low) over the last 1.5 s."""
+    rows = _drifting_descent(Estimator(EstimatorConfig(rangefinder_pos_frd_m=(0.0, 0.0, 0.0))), drift_m_s)
+    err = np.array([e - h for t, h, e in rows if t >= 2.5])
+    assert err.size > 100
+    assert err.min() >= -0.02 and err.max() <= 0.01, (err.min(), err.max())
+
+
+def test_the_plane_rate_is_not_extrapolated_past_a_range_gap():
+    """Rangefinder lost at 2 s while the EKF drifts at 0.12 m/s: the plane moves with its rate for
+    at most PLANE_EXTRAPOLATE_S (1.2 cm), then holds; after a gap over PLANE_RATE_GAP_S the rate
+    restarts from 0 (the drift seen before a gap is not assumed after it)."""
+    from companion.estimation.estimator import PLANE_EXTRAPOLATE_S, PLANE_RATE_GAP_S
+    est = Estimator(EstimatorConfig(rangefinder_pos_frd_m=(0.0, 0.0, 0.0)))
+    _drifting_descent(est, 0.12, t_end=3.0, range_until=2.0)
+    assert est.plane_c_rate == pytest.approx(-0.12, abs=0.03)        # c = -(z + r): falls as z grows
+    assert est.plane_at(3.0) - est.plane_c == pytest.approx(est.plane_c_rate * PLANE_EXTRAPOLATE_S)
+    rate = est.plane_c_rate
+    est.update(AttitudeSample(3.01, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    est.update(LocalPositionSample(3.01, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
+    est.update(DistanceSample(3.01, 0.05, 0.0, 100.0))
+    assert 3.01 - 2.0 > PLANE_RATE_GAP_S and rate != 0.0
+    assert est.plane_c_rate == 0.0 and est.plane_c == pytest.approx(-0.05)
