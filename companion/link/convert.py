@@ -54,13 +54,31 @@ def local_position_from(m: Any) -> LocalPositionSample:
     return LocalPositionSample(m.time_boot_ms / 1e3, (m.x, m.y, m.z), (m.vx, m.vy, m.vz))
 
 
+#: a uint16 ``current_distance`` at least this (cm) and above ``max_distance``: a wrapped negative
+#: reading (int16 range: -327.68..-0.01 m)
+WRAPPED_NEGATIVE_CM = 0x8000
+
+
 def distance_from(m: Any) -> DistanceSample | None:
     """DISTANCE_SENSOR (#132) facing down (orientation 25) -> metres; None for other orientations.
 
     ``current_distance`` outside ``[min_distance, max_distance]`` (all in cm) gives NaN.
+
+    A negative reading arrives wrapped: PX4's DISTANCE_SENSOR stream writes the float distance
+    (``distance_sensor.current_distance``, m) times 100 into the uint16 field, and SIH's range at the
+    CoM reads -1..-3 cm once the vehicle rests on its ground (measured: 65533-65534 in a full
+    MAVSDK mission, where the companion took them for 655 m, rejected them as invalid for 1 s
+    and stopped the landing with ``range_stale`` on the ground). A value of at least
+    :data:`WRAPPED_NEGATIVE_CM` beyond ``max_distance`` is read as ``value - 65536`` cm: below the
+    minimum, the surface at (or in) the sensor; with a minimum of 0 that is a range of 0.
     """
     if m.orientation != MAV_SENSOR_ROTATION_PITCH_270:
         return None
-    lo, hi, cur = m.min_distance / 100.0, m.max_distance / 100.0, m.current_distance / 100.0
+    raw = m.current_distance
+    if raw >= WRAPPED_NEGATIVE_CM and raw > m.max_distance:
+        raw -= 0x10000
+    lo, hi, cur = m.min_distance / 100.0, m.max_distance / 100.0, raw / 100.0
+    if cur < 0.0 and lo == 0.0:
+        cur = 0.0
     dist = cur if lo <= cur <= hi else math.nan
     return DistanceSample(m.time_boot_ms / 1e3, dist, lo, hi, cur < lo)

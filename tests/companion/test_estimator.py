@@ -109,6 +109,27 @@ def test_distance_sensor_below_min_from_mavlink():
     assert math.isnan(s.distance_m) and not s.below_min
 
 
+def test_a_wrapped_negative_distance_from_px4_is_below_the_minimum_not_invalid():
+    """PX4 SIH on its ground (range at the CoM): current_distance 65533-65534 (-3/-2 cm written
+    into the uint16). Taken for 655 m they were rejected for 1 s and the landing stopped with
+    range_stale on the ground; now: min 0 -> a range of 0, min 5 cm -> below the minimum."""
+    from types import SimpleNamespace
+
+    from companion.link.convert import distance_from
+    m = SimpleNamespace(orientation=25, min_distance=0, max_distance=10000, current_distance=65534,
+                        time_boot_ms=20220)
+    s = distance_from(m)
+    assert s.distance_m == 0.0 and not s.below_min
+    m.min_distance = 5
+    s = distance_from(m)
+    assert math.isnan(s.distance_m) and s.below_min
+    est = Estimator(EstimatorConfig())
+    assert est.update(s) and est.rejected == {}
+    m.current_distance = 12000         # beyond max_distance but not a wrapped negative: invalid
+    s = distance_from(m)
+    assert math.isnan(s.distance_m) and not s.below_min
+
+
 def _drifting_descent(est, drift_m_s, t_end=4.0, range_until=None):
     """A 4 s descent (1.30 -> 0.05 m, cosine profile, at rest at the end) as PX4 SIH reported it in
     the full MAVSDK missions: EKF position and velocity running ``drift_m_s`` downward off the truth
