@@ -117,12 +117,15 @@ def history(ap: Any) -> list[tuple[float, str, bool]]:
 
 
 def landed_disarmed(ap: Any) -> bool:
-    """At the end: disarmed and the land detector says landed."""
+    """At the end: disarmed on the ground (PX4: :func:`px4sitl.disarm_fault` finds nothing)."""
     if getattr(ap, "kind", "px4") == "sitl":
         r = ap.result()
         return (not r["armed"]) and bool(r["px4_landed"])
     ulog = _ulog(ap)
-    return px4sitl.nav_states(ulog)[-1][2] != ARMING_STATE_ARMED and px4sitl.landed_at_end(ulog)
+    fault = px4sitl.disarm_fault(ulog)
+    if fault is not None:
+        print(f"\nPX4: {fault}")
+    return px4sitl.nav_states(ulog)[-1][2] != ARMING_STATE_ARMED and fault is None
 
 
 def touchdown(ap: Any) -> px4sitl.Touchdown:

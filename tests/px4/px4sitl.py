@@ -354,9 +354,44 @@ def nav_states(ulog: Any) -> list[tuple[float, int, int]]:
     return out
 
 
-def landed_at_end(ulog: Any) -> bool:
+#: commander's ``arm_disarm_reason_t`` (``vehicle_status.latest_disarming_reason``; PX4 main's
+#: generated events enum, the order of ``arm_disarm_reason_str`` in Commander.cpp)
+DISARM_REASON_COMMAND_EXTERNAL = 4
+DISARM_REASON_AUTO_DISARM_LAND = 6
+
+
+def disarm_fault(ulog: Any) -> str | None:
+    """Why the flight did not end disarmed on the ground in PX4's own terms, or None.
+
+    PX4 disarms on a non-forced request only while its land detector says ``landed`` or
+    ``maybe_landed`` (``Commander::disarm``: ``landed = landed || maybe_landed``, else "Disarming
+    denied: not landed"), and by itself (``COM_DISARM_LAND``) once ``landed``. The companion
+    disarms (not forced) on its own sensed touchdown when PX4's auto-disarm has not come within
+    ``mission.disarm_timeout_s``; PX4 accepting it is the check. PX4's last logged
+    ``vehicle_land_detected.landed`` is not: the ULog stops at the disarm (SDLOG_MODE 0) and the
+    land detector publishes on a change or at 1 Hz, so a disarm accepted on ``maybe_landed`` ends
+    the log with ``landed`` false (2 of 5 full pymavlink missions). Required: disarmed at the
+    end, by an external command or the land auto-disarm, with the land detector's last sample at
+    or before the disarm saying ``landed`` (auto-disarm) or ``landed``/``maybe_landed`` (command)."""
+    vs = topic(ulog, "vehicle_status")
+    arming, t = vs["arming_state"], vs["timestamp"]
+    if int(arming[-1]) == 2:
+        return "still armed at the end of the ULog"
+    armed = [i for i in range(len(arming)) if int(arming[i]) == 2]
+    if not armed:
+        return "never armed"
+    i = armed[-1] + 1
+    reason = int(vs["latest_disarming_reason"][i])
     ld = topic(ulog, "vehicle_land_detected")
-    return bool(ld["landed"][-1])
+    k = [j for j in range(len(ld["timestamp"])) if ld["timestamp"][j] <= t[i]]
+    landed = bool(ld["landed"][k[-1]]) if k else False
+    maybe = bool(ld["maybe_landed"][k[-1]]) if k else False
+    if reason == DISARM_REASON_AUTO_DISARM_LAND and landed:
+        return None
+    if reason == DISARM_REASON_COMMAND_EXTERNAL and (landed or maybe):
+        return None
+    return (f"disarmed at {t[i] * 1e-6:.3f} s by reason {reason} with the land detector at "
+            f"landed={landed} maybe_landed={maybe}")
 
 
 def first_time(ulog: Any, name: str, fieldname: str, value: int) -> float | None:

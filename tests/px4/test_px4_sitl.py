@@ -61,7 +61,8 @@ def _after_offboard(ulog, states: list[tuple[float, int, int]]) -> list[int]:
 def _landed_disarmed(ulog) -> None:
     states = px4sitl.nav_states(ulog)
     assert states[-1][2] == ARMING_STATE_STANDBY, f"not disarmed at the end: {states}"
-    assert px4sitl.landed_at_end(ulog), "vehicle_land_detected.landed is false at the end"
+    fault = px4sitl.disarm_fault(ulog)
+    assert fault is None, fault
 
 
 def _landing_ok(ap, label: str) -> list[tuple[float, str, bool]]:
