@@ -65,7 +65,7 @@ def _landed_disarmed(ulog) -> None:
     assert fault is None, fault
 
 
-def _landing_ok(ap, label: str) -> list[tuple[float, str, bool]]:
+def _landing_ok(ap, label: str, max_down_m_s: float = MAX_TOUCHDOWN_DOWN_M_S) -> list[tuple[float, str, bool]]:
     """The autopilot's own record: landed and disarmed at the end, still in OFFBOARD (PX4 stays
     there after an OFFBOARD landing), touchdown within the bounds; returns its mode history."""
     ap.stop()
@@ -75,7 +75,7 @@ def _landing_ok(ap, label: str) -> list[tuple[float, str, bool]]:
     td = autopilots.touchdown(ap)
     print("\n" + td.line(f"{ap.kind} {label}",
                           "PX4 ground truth" if ap.kind == "px4" else "our SITL's plant"))
-    assert td.v_down_m_s <= MAX_TOUCHDOWN_DOWN_M_S and td.tilt_mrad <= MAX_TOUCHDOWN_TILT_MRAD
+    assert td.v_down_m_s <= max_down_m_s and td.tilt_mrad <= MAX_TOUCHDOWN_TILT_MRAD, td
     assert td.drift_m <= MAX_DRIFT_M
     return states
 
@@ -91,14 +91,22 @@ def test_takeover_after_our_takeoff_lands_and_disarms(autopilot, backend, tmp_pa
     _landing_ok(autopilot, f"takeover {backend}")
 
 
-def test_full_mission_from_the_ground(autopilot, tmp_path):
-    comp = Companion(autopilot, *autopilot.companion_args, log=tmp_path / "fly.mcap",
+#: issue 20: touchdown sensed, never cut in the air: <= 0.4 m/s down. The full missions from the
+#: ground with --backend mavsdk hit at 0.91-1.17 m/s (3 of 3, PX4 ground truth) before the plane
+#: offset tracked the EKF's drift (0.09-0.12 m/s off the truth near the ground in those flights:
+#: contact was declared 0.14-0.24 s before the truth touchdown); this test would have caught it
+MAX_MISSION_TOUCHDOWN_DOWN_M_S = 0.4
+
+
+@pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
+def test_full_mission_from_the_ground(autopilot, backend, tmp_path):
+    comp = Companion(autopilot, *autopilot.companion_args, backend=backend, log=tmp_path / "fly.mcap",
                      config=autopilot.vehicle_config)
     rc, out, err = comp.finish(120.0)
     assert rc == 0, err[-3000:]
     # the mission waited through the landed_state TAKEOFF and the Hold afterwards
     assert "mission: takeoff " in err and "mission: hover_before_takeover " in err
-    states = _landing_ok(autopilot, "full mission pymavlink")
+    states = _landing_ok(autopilot, f"full mission {backend}", max_down_m_s=MAX_MISSION_TOUCHDOWN_DOWN_M_S)
     modes = [m for _, m, _ in states]
     assert modes[0] == "AUTO_LOITER" and "AUTO_TAKEOFF" in modes
     assert modes.index("AUTO_TAKEOFF") < modes.index("OFFBOARD")
