@@ -106,15 +106,18 @@ def rate_loop_truth_doublets(plant: PlantConfig, axis: int, icfg: "IdentifyConfi
 
 
 def rate_loop_truth_replay(plant: PlantConfig, axis: int, t_u: np.ndarray, u: np.ndarray,
-                           model: str = FIRST_ORDER, params_file: str | None = None) -> ResponseFit:
+                           model: str = FIRST_ORDER, params_file: str | None = None,
+                           param_overrides: dict[str, float] | None = None) -> ResponseFit:
     """The SITL's rate loop fitted on **the same input identify flew**: the rate setpoints
     ``u(t_u)`` of ``axis`` as identify sent them (hold + doublets) fed straight into the commander
     of a noise-free copy of ``plant`` (no link, other axes 0), the rate PX4 reports (its filtered
     gyro) fitted with the same model. Isolates identify's own error (noise, link, stamp mapping,
-    the flight around it) from the model's dependence on the excitation."""
+    the flight around it) from the model's dependence on the excitation. ``param_overrides``: the
+    PX4 parameters on top of ``params_file`` (a vehicle file's ``[px4]``, as the flight had them)."""
     quiet = dataclasses.replace(plant, disturbances=False, sensor_noise=False, start="hover",
                                 start_height_m=3.0, wind_ned_m_s=(0.0, 0.0, 0.0), gust_std_m_s=0.0)
-    sim = Simulation(SimConfig(plant=quiet, params_file=params_file))
+    sim = Simulation(SimConfig(plant=quiet, params_file=params_file,
+                               param_overrides=dict(param_overrides or {})))
     c = sim.commander
     hov = float(sim.plant.hover_motor_cmd())
     c.on_attitude_target(sim.t_s, 128, (1, 0, 0, 0), 0.0, 0.0, 0.0, hov)
