@@ -28,6 +28,13 @@ What is measured and which key it sets (each with a one-sigma uncertainty and it
   (``controller.lateral.obs_pos_std_m``, ``obs_vel_std_m_s``), their sample period
   (``obs_sample_s``); attitude, gyro and accelerometer noise are reported only. An EKF's output is
   smooth and correlated, which reads low: the written values are floored (:data:`NOISE_FLOORS`).
+* Horizontal drag (``controller.lateral.drag_1_s``, 1/s): a level multirotor's thrust has no body
+  x/y component, so the accelerometer's body x/y specific force is the horizontal drag per mass:
+  ``acc_xy = -c v_xy_body + bias`` (the NED velocity rotated into the body by the attitude, both
+  interpolated to the IMU samples), least squares over the OFFBOARD flight (the doublets move the
+  vehicle at 0.1-0.5 m/s). Written when the vehicle moved enough for a fit uncertain by at most
+  :data:`DRAG_MAX_REL_STD` (else noted, the configured drag kept). The lateral plan's drag model:
+  PX4 SIH's 1 1/s against the default 0.19 put the landing point 6-8 cm off on a 10 deg slope.
 * Rest height (ground start only): mean rangefinder reading at rest + the mount's body z
   (``estimator.rangefinder_pos_frd_m``) = the CoM height at touchdown on flat ground, written as
   ``gear.height_m`` (feet below the CoM), so the estimator's height at touchdown equals the
@@ -54,6 +61,12 @@ AXES = ("roll", "pitch", "yaw")
 NOISE_FLOORS = {"touchdown.range_std_m": 0.002, "estimator.kf_height_std_m": 0.005,
                 "estimator.kf_vel_std_m_s": 0.01, "controller.lateral.obs_pos_std_m": 0.005,
                 "controller.lateral.obs_vel_std_m_s": 0.01}
+#: the horizontal drag is written when its fit is uncertain by at most this fraction (one sigma)
+DRAG_MAX_REL_STD = 0.2
+#: and the (averaged) body velocity it is fitted on spans at least this (std, m/s)
+DRAG_MIN_SPEED_STD_M_S = 0.01
+#: s, moving average on the accelerometer and the velocity before the drag fit
+DRAG_SMOOTH_S = 0.5
 #: a second-order rate model is chosen when its residual variance is below this fraction of the first order's
 SECOND_ORDER_GAIN = 0.7
 
@@ -170,6 +183,45 @@ def thrust_fit(sig: Signals, blocks: dict[str, tuple[float, float]]) -> Response
                         regressors=vd[:, None], delay_bounds_s=(0.0, 0.15), tau_bounds_s=(0.003, 0.3))
 
 
+def drag_fit(sig: Signals, blocks: dict[str, tuple[float, float]]) -> tuple[float, float, float] | None:
+    """``(c, c_std, v_std)``: the horizontal drag per mass (1/s) from the accelerometer's body x/y
+    against the body-frame horizontal velocity over the OFFBOARD flight (module docstring), its
+    one-sigma uncertainty, and the body speed's spread it was fitted on (m/s); None without data."""
+    if "offboard" not in blocks or sig.imu.shape[0] < 50 or sig.pos.shape[0] < 10 or sig.att.shape[0] < 10:
+        return None
+    t0, t1 = blocks["offboard"]
+    w = _window(sig.imu, max(t0, sig.pos[0, 1], sig.att[0, 1]), min(t1, sig.pos[-1, 1], sig.att[-1, 1]))
+    if w.shape[0] < 50:
+        return None
+    t = w[:, 1]
+    vn, ve, vd = (np.interp(t, sig.pos[:, 1], sig.pos[:, c]) for c in (5, 6, 7))
+    roll, pitch = (np.interp(t, sig.att[:, 1], sig.att[:, c]) for c in (2, 3))
+    yaw = np.interp(t, sig.att[:, 1], np.unwrap(sig.att[:, 4]))
+    cr, sr, cp, spi, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    # body x and y axes in NED (columns 1 and 2 of R_ned_from_body, ZYX Euler)
+    vbx = cy * cp * vn + sy * cp * ve - spi * vd
+    vby = (cy * spi * sr - sy * cr) * vn + (sy * spi * sr + cy * cr) * ve + cp * sr * vd
+    # the same moving average on both sides (a linear filter keeps the linear relation): the
+    # velocity's white noise (~0.02 m/s, as large as the doublets' speeds) would otherwise bias the
+    # slope low by var(v) / (var(v) + var(noise)), about half (measured: 0.52 for SIH's 1.0)
+    k = max(1, int(round(DRAG_SMOOTH_S / float(np.median(np.diff(t))))))
+    box = np.ones(k) / k
+    ax_, ay_, vbx, vby = (np.convolve(x, box, mode="valid") for x in (w[:, 2], w[:, 3], vbx, vby))
+    n = ax_.shape[0]
+    if n < 50:
+        return None
+    a = np.zeros((2 * n, 3))
+    a[:n, 0], a[n:, 0] = -vbx, -vby
+    a[:n, 1], a[n:, 2] = 1.0, 1.0          # accelerometer biases per axis
+    y = np.concatenate([ax_, ay_])
+    coef, *_ = np.linalg.lstsq(a, y, rcond=None)
+    resid = y - a @ coef
+    dof = max(1, 2 * n - 3)
+    # the averaged samples are correlated over k: k times fewer independent ones
+    cov = np.linalg.inv(a.T @ a) * float(resid @ resid) / dof * k
+    return float(coef[0]), float(math.sqrt(cov[0, 0])), float(np.std(np.concatenate([vbx, vby])))
+
+
 def analyse(d: FlightData, cfg: IdentifyConfig, rangefinder_z_m: float) -> IdentifyResult:
     """Fit everything :class:`FlightData` allows (module docstring) and decide acceptance.
 
@@ -269,6 +321,16 @@ def analyse(d: FlightData, cfg: IdentifyConfig, rangefinder_z_m: float) -> Ident
         dead = 0.5 * (r.delay_s + p.delay_s) - lat0
         _set(res, "controller.lateral.rate_delay_s", max(0.0, dead),
              0.5 * math.hypot(r.std["delay_s"], p.std["delay_s"]))
+    # -------- horizontal drag
+    df = drag_fit(sig, d.blocks)
+    if df is not None:
+        c, c_std, v_std = df
+        res.measured["horizontal_drag_1_s"] = {"value": c, "std": c_std, "speed_std_m_s": v_std}
+        if v_std >= DRAG_MIN_SPEED_STD_M_S and c > 0.0 and c_std <= DRAG_MAX_REL_STD * c:
+            _set(res, "controller.lateral.drag_1_s", c, c_std)
+        else:
+            res.notes.append(f"horizontal drag {c:.3g} ± {c_std:.2g} 1/s on a body speed spread of "
+                             f"{v_std:.3f} m/s: too uncertain, controller.lateral.drag_1_s not written")
     # -------- noise levels in the hover
     if "hover" in d.blocks:
         t0, t1 = d.blocks["hover"]

@@ -39,6 +39,7 @@ SOURCES = {
     "controller.lateral.obs_pos_std_m": "LOCAL_POSITION_NED x/y noise in the hover (white part)",
     "controller.lateral.obs_vel_std_m_s": "LOCAL_POSITION_NED vx/vy noise in the hover (white part)",
     "controller.lateral.obs_sample_s": "LOCAL_POSITION_NED sample period as received",
+    "controller.lateral.drag_1_s": "accelerometer body x/y vs body velocity over the flight (horizontal drag per mass)",
     "gear.height_m": "rangefinder at rest + its mount's body z: the CoM height at touchdown",
 }
 
