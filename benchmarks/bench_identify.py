@@ -9,6 +9,14 @@ Hold), and its errors against the SITL's truth.
 1 m, lockstep) with the default configuration and with the identified one, on the nominal vehicle
 and on a different true vehicle (1.9 kg, thrust coefficient +9.5 %, motor lag 40 ms, inertia
 +30 %, 20 ms latency); prints the mean landing figures from the SITL's ground truth.
+
+``python benchmarks/bench_identify.py --vehicle NAME [--vehicle NAME ...] --seeds 10``: issue 16's
+"landing after identify" on example vehicle files (:mod:`harness.identify_vehicles`): identify
+the file's airframe from the ground (10 ms), print fitted vs truth, then land on a 10° slope from
+1 m on the file's airframe with the paper's mismatch applied to it (mass +20 %, inertia -15 %,
+thrust coefficient -10 %, CoM 5 mm right: beyond what identify saw) with the hand-written config
+(the file's spec-sheet values) and with identify's ``vehicle.toml`` over it; prints landed ok and
+the mean / max of attitude error, landing point and normal speed.
 """
 
 from __future__ import annotations
@@ -101,11 +109,61 @@ def compare_landing(seeds: int) -> list[dict]:
     return rows
 
 
+def compare_vehicles(names: list[str], seeds: int, out_dir: str) -> tuple[list[str], list[str]]:
+    """(fitted-vs-truth lines, landing table lines) for the vehicle files ``names``."""
+    from harness.identify_vehicles import hand_written_config, identify_vehicle, land, landing_table_row, truth_of
+    fits = ["| vehicle | hover fit / truth | roll lag fit / truth (ms) | rate dead time fit / truth (ms) | "
+            "thrust lag fit / truth (ms) | latency fit / truth (ms) | rest height fit / truth (mm) | "
+            "drag fit ± sd / truth (1/s) |", "|---|---|---|---|---|---|---|---|"]
+    table = ["| vehicle | config | landed ok | attitude error mean / max (mrad) | landing point mean / max (mm) "
+             "| normal speed mean / max (m/s) | meets targets |", "|---|---|---|---|---|---|---|"]
+    for name in names:
+        idn = identify_vehicle(name, os.path.join(out_dir, f"{name}.toml"))
+        v, m, tr = idn.result.values, idn.result.measured, truth_of(idn, 10.0)
+        veh = idn.vf.vehicle
+        rest = v.get("gear.height_m")
+        drag = m.get("horizontal_drag_1_s", {})
+        fits.append(
+            f"| {name} | {v['controller.vehicle.hover_thrust_norm']:.4f} / {tr['hover_thrust_norm']:.4f} | "
+            f"{1e3 * idn.result.fits['roll'].tau_s:.1f} / {1e3 * tr['rate_tau_s'][0]:.1f} | "
+            f"{1e3 * v['controller.lateral.rate_delay_s']:.1f} / {1e3 * tr['rate_delay_s'][0]:.1f} | "
+            f"{1e3 * m['thrust_tau_s']['value']:.1f} / {1e3 * tr['motor_tau_s']:.1f} | "
+            f"{1e3 * v['controller.latency_s']:.1f} / {1e3 * tr['latency_s']:.1f} | "
+            + (f"{1e3 * rest:.1f}" if rest is not None else "not measured") + f" / {1e3 * tr['rest_height_m']:.1f} | "
+            f"{drag.get('value', float('nan')):.2f} ± {drag.get('std', float('nan')):.2f}"
+            + ("" if "controller.lateral.drag_1_s" in v else " (not written)")
+            + f" / {veh.linear_drag_n_s_m[0] / veh.mass_kg:.2f} |")
+        if idn.out is None:
+            print(f"{name}: {idn.message}", file=sys.stderr)
+        cfgs = [("hand-written", hand_written_config(idn.vf))]
+        if idn.out is not None:
+            cfgs.append(("identified", hand_written_config(idn.vf, idn.out)))
+        for label, cfg in cfgs:
+            r = landing_table_row([land(cfg, idn.vf, s) for s in range(seeds)])
+            table.append(
+                f"| {name} | {label} | {r['landed_ok']}/{r['n']} | "
+                f"{1e3 * r['touchdown_attitude_error_rad_mean']:.2f} / {1e3 * r['touchdown_attitude_error_rad_max']:.2f} | "
+                f"{1e3 * r['landing_point_error_m_mean']:.1f} / {1e3 * r['landing_point_error_m_max']:.1f} | "
+                f"{r['normal_speed_mps_mean']:.3f} / {r['normal_speed_mps_max']:.3f} | "
+                f"{'yes' if r['meets_targets'] else 'no'} |")
+    return fits, table
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--landing", action="store_true", help="identify, then land with default vs identified config")
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--vehicle", action="append", default=[],
+                    help="an example vehicle file's name or a path (repeatable): identify it, then land "
+                         "with the paper's mismatch of it, hand-written vs identified config")
     args = ap.parse_args(argv)
+    if args.vehicle:
+        with tempfile.TemporaryDirectory() as tmp:
+            fits, table = compare_vehicles(args.vehicle, args.seeds, tmp)
+        print("\n".join(fits))
+        print()
+        print("\n".join(table))
+        return 0
     if not args.landing:
         for k, v in run().items():
             print(f"{k}: {v:.4g}")
