@@ -64,7 +64,7 @@ def test_drag_fit_needs_an_offboard_block():
 
 @pytest.mark.slow
 def test_nominal_vehicle_file_identify_then_land_with_paper_mismatch_meets_the_targets(tmp_path):
-    """~45 s: identify (lockstep, from the ground) + 3 landings (seeds 0-2)."""
+    """~50 s (61 s with the machine loaded): identify (lockstep, from the ground) + 3 landings."""
     idn = identify_vehicle("nominal", tmp_path / "vehicle.toml")
     assert idn.out is not None, idn.message
     # identify writes the drag only when its fit is tight: the nominal vehicle's doublets move it
