@@ -17,12 +17,12 @@ import asyncio
 import json
 import logging
 import os
-import signal
 import sys
 from importlib.metadata import entry_points
 from typing import Any, Callable
 
 from companion.errors import CompanionError
+from companion.signals import stop_on_signals
 
 log = logging.getLogger("companion")
 
@@ -186,25 +186,8 @@ async def _fly(args: argparse.Namespace) -> int:
                      sysid=cfg.link.sysid, compid=cfg.link.compid, stream_rates=budget.stream_rates,
                      heartbeat_timeout_s=cfg.link.heartbeat_timeout_s, **signing_kw)
     stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
     mission = Mission(cfg, link, clock, recorder=rec, rc_enabled=not args.no_rc, stop=stop)
-    main_task = asyncio.current_task()
-    presses = 0
-
-    def on_sigint() -> None:
-        nonlocal presses
-        presses += 1
-        if presses == 1:
-            print("Ctrl-C: handing the vehicle to PX4 and stopping (press again to stop now)", file=sys.stderr)
-            stop.set()
-        elif main_task is not None:
-            main_task.cancel()
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        try:
-            loop.add_signal_handler(sig, on_sigint)
-        except (NotImplementedError, RuntimeError):
-            pass
+    stop_on_signals(stop)
     try:
         if not args.skip_param_check:
             mission.preflight_hook = param_preflight

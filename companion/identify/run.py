@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import dataclasses
-import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,7 @@ from companion.config import AppConfig, read_toml_file
 from companion.identify.analyse import IdentifyResult, analyse
 from companion.identify.output import vehicle_toml, write_report
 from companion.identify.procedure import FlightData
+from companion.signals import stop_on_signals
 
 EXIT_OK, EXIT_FAILSAFE, EXIT_USAGE = 0, 1, 2
 
@@ -70,24 +70,7 @@ async def identify_main(args: argparse.Namespace, cfg: AppConfig, open_recorder:
     mission = IdentifyMission(cfg, link, clock, recorder=rec, stop=stop)
     if not args.skip_param_check:
         mission.preflight_hook = identify_preflight
-    loop = asyncio.get_running_loop()
-    main_task = asyncio.current_task()
-    presses = 0
-
-    def on_sigint() -> None:
-        nonlocal presses
-        presses += 1
-        if presses == 1:
-            print("Ctrl-C: handing the vehicle to PX4 and stopping (press again to stop now)", file=sys.stderr)
-            stop.set()
-        elif main_task is not None:
-            main_task.cancel()
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        try:
-            loop.add_signal_handler(sig, on_sigint)
-        except (NotImplementedError, RuntimeError):
-            pass
+    stop_on_signals(stop)
     try:
         mres = await mission.run(takeover=args.takeover)
     except asyncio.CancelledError:
