@@ -18,6 +18,7 @@ from typing import Any
 from companion.errors import ConfigError
 from companion.estimation.estimator import EstimatorConfig
 from companion.estimation.latency import LatencyConfig
+from companion.goaround import GoAroundConfig
 from companion.identify.config import IdentifyConfig
 from companion.touchdown import TouchdownConfig
 
@@ -192,6 +193,7 @@ class AppConfig:
     latency: LatencyConfig = field(default_factory=LatencyConfig)   # online setpoint -> rate delay estimate
     controller: Any = field(default_factory=_controller_default)
     identify: IdentifyConfig = field(default_factory=IdentifyConfig)   # `companion identify` only
+    goaround: GoAroundConfig = field(default_factory=GoAroundConfig)   # climb back and retry before the commit point
 
     def __post_init__(self) -> None:
         # one source of truth: the loop rate and the landing horizon are set in [loop] and

@@ -23,9 +23,12 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from companion.config import AppConfig
+from companion import goaround as ga
 from companion import touchdown as td
-from companion.estimation.estimator import Estimator, EstimatorConfig
+from companion.estimation.estimator import Estimator, EstimatorConfig, slope_normal_ned
 from companion.estimation.latency import DelayFit, LatencyTracker, rate_delay_from_fit
 from companion.link.base import Sample
 from companion.types import AttitudeSample, RateThrustSetpoint, StateEstimate
@@ -42,6 +45,7 @@ class Phase(enum.Enum):
     HOLD = "hold"            # hover at the takeover point (pre-stream, settle, RC warm-up)
     LANDING = "landing"      # LQT+RC over [t0, tf]
     CUT = "cut"              # touchdown: thrust ramped down to cut_thrust, zero rates
+    GO_AROUND = "go_around"  # landing given up before the commit point: climbing back to the start height
     ABORTED = "aborted"      # a failsafe fired: the mission hands the vehicle to PX4
 
 
@@ -124,6 +128,19 @@ class FlightCore:
         self.latency_tracker = LatencyTracker(cfg.latency, cfg.loop.period_ns * 1e-9, tau)
         self.latency_estimate_s: float | None = None   # link latency the latest accepted fit stands for
         self.latency_used_s: float | None = None       # the one the landing flies with (set at "plan")
+        # go-around (companion.goaround): how many the landing may still fly, why each was flown
+        self.go_arounds_left = cfg.goaround.retries
+        self.go_around_reasons: list[str] = []
+        self.go_around_exhausted = False   # a go-around was needed with none left: the fault says why
+        self.commit: ga.CommitPoint | None = None   # planned commit point of the landing in force
+        self.committed = False
+        self.climb: ga.ClimbProfile | None = None    # the go-around's height reference while climbing
+        self.start_height_m: float | None = None     # height the first landing started from
+        self._range_rejects0 = 0
+        self._plan_problem: str | None = None
+        self.commit_state: dict[str, float] | None = None   # the approach at its commit point (diagnostics)
+        self._slope_n = slope_normal_ned(math.radians(cfg.slope.roll_deg), math.radians(cfg.slope.pitch_deg))
+        self._slope_tilt = math.acos(max(-1.0, min(1.0, -self._slope_n[2])))
 
     # ------------------------------------------------------------------ inputs
     def on_sample(self, sample: Sample, t_ns: int) -> None:
@@ -166,6 +183,8 @@ class FlightCore:
             self.t0_s = float(plan.t0_s)
             self.tf_s = float(plan.tf_s)
             self.phase = Phase.LANDING
+            if self.cfg.goaround.enabled:
+                self._arm_go_around(plan)
         elif name == "rewarm":
             # once PX4 is in OFFBOARD our setpoints drive the vehicle: restart the observer and
             # RC from the current estimate (before, they compared the plant with ignored inputs)
@@ -267,7 +286,7 @@ class FlightCore:
         if self.phase in (Phase.IDLE, Phase.ABORTED) or est is None:
             return TickResult(None, self.phase, est, None, self.fault)
         fault = self._check(est, t_ns)
-        if fault is not None and self.phase in (Phase.HOLD, Phase.LANDING):
+        if fault is not None and self.phase in (Phase.HOLD, Phase.LANDING, Phase.GO_AROUND):
             self.fault = fault
             self.phase = Phase.ABORTED
             return TickResult(None, self.phase, est, None, fault)
@@ -286,6 +305,8 @@ class FlightCore:
                                     self.cfg.mission.cut_thrust)
             self.last_setpoint = sp
             return TickResult(sp, self.phase, est, {"cut_fraction": a}, None, self.td_diag)
+        if self.phase is Phase.GO_AROUND:
+            self._climb_step(est, t_s)
         sp, diag = self.controller.step(est, t_s)
         est_c = est
         if self.sink_start_s is not None:
@@ -305,15 +326,137 @@ class FlightCore:
             self._track_plan_sink(t_s, diag.y_ref[0])
         if self.phase is Phase.HOLD:
             self._hold_ref = diag.y_ref
-        if self.phase is Phase.LANDING or (self.phase is Phase.HOLD and self.engaged):
+        if self.phase is Phase.LANDING or self.phase is Phase.GO_AROUND or (self.phase is Phase.HOLD and self.engaged):
             # also while hovering before t0: a hover that is already diving must not start a landing;
             # not before OFFBOARD, while PX4's mode flies the vehicle away from the pre-stream hold
-            err = self._tracking_fault(est_c, diag.y_ref)
+            # climbing out: the height only (the attitude that made it go around is being levelled)
+            err = self._tracking_fault(est_c, diag.y_ref, height_only=self.phase is Phase.GO_AROUND)
+            if self.phase is Phase.LANDING and self.commit is not None and not self.committed:
+                # before the commit point a landing going wrong goes around instead (companion.goaround)
+                reason = self._go_around_reason(est, t_s, diag.y_ref, err)
+                if reason is not None:
+                    err = self._go_around(est, t_s, reason)
+                    if err is None:
+                        return TickResult(sp, self.phase, est, diag, None, self.td_diag, lat_diag)
             if err is not None:
                 self.fault = err
                 self.phase = Phase.ABORTED
                 return TickResult(None, self.phase, est, diag, err, self.td_diag, lat_diag)
         return TickResult(sp, self.phase, est, diag, None, self.td_diag, lat_diag)
+
+    # --------------------------------------------------------------- go-around
+    def _climb_accel(self) -> float:
+        """Acceleration the go-around's climb reference asks for, m/s^2 (<= 0: no climb possible):
+        ``climb_accel_fraction`` of the collective headroom at the slope attitude's tilt, about the
+        hover thrust the height RC measured (else the configured one)."""
+        hover = self.controller.current_plan.hover_eff if (
+            self.controller.current_plan is not None and self.controller.current_plan.hover_eff) else None
+        hover = hover or self.cfg.controller.vehicle.hover_thrust_norm
+        a_up = ga.climb_accel_m_s2(self.cfg.controller.limits.thrust_max_norm, hover, self._slope_tilt)
+        return self.cfg.goaround.climb_accel_fraction * a_up
+
+    def _arm_go_around(self, plan: Any) -> None:
+        """At the landing's install: its planned commit point (from the height reference, every
+        10 ms), the approach's baselines, and the start height the first landing began at."""
+        g = self.cfg.goaround
+        if self.start_height_m is None:
+            self.start_height_m = float(plan.reference.y0[0])
+        lag = (self.cfg.touchdown.thrust_lag_s + self.cfg.loop.period_ns * 1e-9
+               + max(0.0, (self.latency_used_s or 0.0) - self.cfg.controller.latency_s))
+        accel = self._climb_accel()
+        ts = np.arange(plan.t0_s, plan.tf_s + 1e-9, 0.01)
+        h, dh, _ = plan.reference.segments[0].evaluate(ts)
+        drop = self.cfg.gear.radius_m * math.sin(self._slope_tilt)
+        self.commit = ga.commit_point(ts.tolist(), np.ravel(h).tolist(), (-np.ravel(dh)).tolist(),
+                                      self.controller.touchdown_height_m, lag, accel, drop, g.clearance_margin_m)
+        self.committed = accel <= 0.0
+        e = self.estimator.rejected
+        self._range_rejects0 = e["range_invalid"] + e["range_out_of_limits"]
+        lp = plan.lateral_plan
+        self._plan_problem = (f"plan infeasible: the lateral plan exceeds the rotor limits (peak "
+                              f"{lp.peak_accel_rad_s2:.1f} rad/s^2)"
+                              if g.on_rotor_limit_plan and lp is not None and not lp.feasible else None)
+
+    def _go_around_reason(self, est: StateEstimate, t_s: float, y_ref: tuple[float, ...],
+                          tracking: str | None) -> str | None:
+        """Per tick before the commit point: why to go around now (None: carry on). Latches the
+        commit once the planned commit time or the live commit height is reached."""
+        c = self.commit
+        assert c is not None
+        above = est.height_m - self.controller.touchdown_height_m
+        committing = t_s >= c.t_s or above <= ga.commit_height_m(
+            -est.vz_up_m_s, c.lag_s, c.accel_m_s2, c.levelling_drop_m, self.cfg.goaround.clearance_margin_m)
+        e = self.estimator
+        newest = max(e.att.t_boot_s, e.pos.t_boot_s, e.rng.t_boot_s) if e.rng is not None else math.nan
+        range_age = newest - max(e.rng.t_boot_s, e.range_below_min_t) if e.rng is not None else math.inf
+        rej = e.rejected["range_invalid"] + e.rejected["range_out_of_limits"] - self._range_rejects0
+        x = ga.Approach(tracking or self._plan_problem, range_age, rej, committing)
+        if committing:
+            x = ga.Approach(x.tracking_fault, range_age, rej, True, *self._predict_touchdown(est, t_s))
+            self.commit_state = {"t_s": t_s, "above_td_m": above, "sink_m_s": -est.vz_up_m_s,
+                                 "attitude_error_rad": x.attitude_error_rad, "normal_speed_m_s": x.normal_speed_m_s,
+                                 "tangential_speed_m_s": x.tangential_speed_m_s,
+                                 "landing_point_error_m": x.landing_point_error_m}
+        reason = ga.assess(self.cfg.goaround, x)
+        if reason is None and committing:
+            self.committed = True
+        return reason
+
+    def _predict_touchdown(self, est: StateEstimate, t_s: float) -> tuple[float, float, float, float]:
+        """The touchdown state predicted at the commit point (once per landing: the nominal closed
+        loop over the plan's remaining rows, ~0.1 s of the 4 s): attitude error to the slope
+        (roll, pitch), normal speed (the plan's final sink + the vertical speed error now, along
+        the normal), speed along the slope and distance from the landing point (lateral mode: the
+        coupled axes' predicted position and velocity errors at tf; else the current ones)."""
+        pred = self.controller.predicted_touchdown_error()
+        att = max(abs(pred[1]), abs(pred[2])) if pred is not None else 0.0
+        plan = self.controller.current_plan
+        _h, dh, _ = plan.reference.segments[0].evaluate(t_s)
+        cos_t = math.cos(self._slope_tilt)
+        vn = (plan.reference.touchdown_sink_m_s + abs(est.vz_up_m_s - float(np.ravel(dh)[0]))) * cos_t
+        lat = self.controller.lateral_touchdown_prediction()
+        if lat is not None:
+            vt = math.hypot(*(v for _p, v in lat.values()))
+            lp = math.hypot(*(p for p, _v in lat.values()))
+        else:
+            v = est.vel_ned_m_s
+            vt = math.hypot(v[0], v[1]) / max(cos_t, 0.5)
+            lp = math.hypot(est.pos_ned_m[0], est.pos_ned_m[1])
+        return att, vn, vt, lp
+
+    def _go_around(self, est: StateEstimate, t_s: float, reason: str) -> str | None:
+        """Start the climb back to the start height (phase GO_AROUND; None), or, with no
+        go-around left, the fault that aborts the landing (PX4 Land: ``go_around_exhausted``)."""
+        if self.go_arounds_left <= 0:
+            self.go_around_exhausted = True
+            return f"{reason} (no go-around left after {len(self.go_around_reasons)})"
+        self.go_arounds_left -= 1
+        self.go_around_reasons.append(reason)
+        g = self.cfg.goaround
+        h1 = self.start_height_m if self.start_height_m is not None else est.height_m
+        self.climb = ga.ClimbProfile.plan(t_s, est.height_m, est.vz_up_m_s, h1, self._climb_accel(),
+                                          g.climb_speed_m_s)
+        # level, over the landing point (lateral hold), at the climb reference's height
+        self.controller.hold(est, level=True, t_s=t_s)
+        self.controller.retarget_height(est.height_m)
+        self.phase = Phase.GO_AROUND
+        self.commit, self.committed = None, False
+        self.td_state, self.td_diag = td.TouchdownState(), None
+        self.sink_start_s, self.sink_by_timeout, self.sink_bound_s = None, False, math.inf
+        self._plan_sink, self._prev_ref, self.hover_thrust_meas = math.nan, None, None
+        return None
+
+    def _climb_step(self, est: StateEstimate, t_s: float) -> None:
+        """One climb tick: the hold's height target follows the climb profile; back in HOLD once
+        the profile ended with the vehicle at the start height, at rest."""
+        c = self.climb
+        assert c is not None
+        h, _v = c.at(t_s)
+        self.controller.retarget_height(h)
+        if (c.done(t_s) and abs(est.height_m - c.h1_m) <= self.cfg.goaround.arrive_tolerance_m
+                and abs(est.vz_up_m_s) < 0.1):
+            self.climb = None
+            self.phase = Phase.HOLD
 
     # --------------------------------------------------------------- touchdown
     def _touchdown(self, est: StateEstimate, t_s: float) -> str | None:
@@ -445,13 +588,15 @@ class FlightCore:
             return f"estimator fault: {fault}"
         return None
 
-    def _tracking_fault(self, est: StateEstimate, y_ref: tuple[float, ...]) -> str | None:
+    def _tracking_fault(self, est: StateEstimate, y_ref: tuple[float, ...], height_only: bool = False) -> str | None:
         """Tracking error so large that the touchdown would miss: abort while there is height."""
         fs = self.cfg.failsafe
         ref_h = y_ref[0]
         if math.isfinite(ref_h) and abs(est.height_m - ref_h) > fs.max_height_error_m:
             return (f"predicted touchdown error too large: height {est.height_m:.3f} m vs reference "
                     f"{ref_h:.3f} m")
+        if height_only:
+            return None
         lim = math.radians(fs.max_attitude_error_deg)
         for ch, val, ref in (("roll", est.roll_rad, y_ref[1]), ("pitch", est.pitch_rad, y_ref[2])):
             if math.isfinite(ref) and abs(val - ref) > lim:

@@ -96,6 +96,8 @@ class MissionResult:
     rejected: dict[str, int] = field(default_factory=dict)
     latency_estimate_s: float | None = None    # online estimate of the link latency (last accepted fit)
     latency_used_s: float | None = None        # the latency the landing flew with (frozen at its plan)
+    go_arounds: int = 0                        # go-arounds flown before the final touchdown (or hand-over)
+    go_around_reasons: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -133,6 +135,7 @@ class Mission:
         self._planner: PlanWorker | None = None
         self._after_tick: list[asyncio.Future[None]] = []
         self._restore_runtime: Any = None
+        self._handover_land = False   # the go-arounds are used up: PX4 Land, whatever failsafe.abort_action says
 
     # ---------------------------------------------------------------- plumbing
     def _set_state(self, state: str, **info: Any) -> None:
@@ -245,7 +248,7 @@ class Mission:
         if self._loop_task is not None and self._loop_task.done():
             raise FailsafeError(self._loop_fault or "control loop stopped")
         st = self.link.status
-        if self.state in ("settle", "landing") and not self._in_offboard():
+        if self.state in ("settle", "landing", "go_around") and not self._in_offboard():
             raise FailsafeError(f"offboard lost: vehicle now in custom_mode 0x{st.custom_mode:08x}"
                                 if st else "offboard lost")
         if st is not None:
@@ -297,6 +300,8 @@ class Mission:
                 self._restore_runtime = None
             result.t0_s, result.tf_s = self.core.t0_s, self.core.tf_s
             result.rejected = dict(self.core.estimator.rejected)
+            result.go_arounds = len(self.core.go_around_reasons)
+            result.go_around_reasons = list(self.core.go_around_reasons)
             result.latency_estimate_s = self.core.latency_estimate_s
             result.latency_used_s = self.core.latency_used_s
         return result
@@ -351,17 +356,48 @@ class Mission:
         self._set_state("settle", seconds=cfg.mission.settle_s)
         lead = cfg.mission.plan_lead_s
         await self._watch(max(0.0, cfg.mission.settle_s - lead))
-        await self._plan_landing(lead)
-        self._set_state("landing", t0_s=self.core.t0_s, tf_s=self.core.tf_s)
-        if self.core.phase is Phase.ABORTED:
-            raise FailsafeError(self.core.fault or "landing plan failed")
-        # the core aborts itself when no contact is sensed within its bound (a loop fault here)
-        await self._wait_for(lambda: self.core.phase is Phase.CUT,
-                             cfg.mission.landing_duration_s + cfg.mission.touchdown_timeout_s
-                             + self.core.max_contact_wait_s() + 1.0, "touchdown", poll_s=0.01)
+        await self._land(lead)
         self._set_state("touchdown", contact=self.core.td_state.reason)
         await self._wait_disarm()
         self._set_state("disarmed")
+
+    async def _land(self, lead_s: float) -> None:
+        """Plan, fly and touch down; a landing the core gives up before its commit point
+        (:mod:`companion.goaround`) climbs back to the start height, settles and is planned again,
+        at most ``goaround.retries`` times. Returns at touchdown (phase CUT); a landing that still
+        goes wrong with no go-around left aborts with PX4 Land as the hand-over."""
+        cfg = self.cfg
+        while True:
+            await self._plan_landing(lead_s)
+            self._set_state("landing", t0_s=self.core.t0_s, tf_s=self.core.tf_s,
+                            attempt=len(self.core.go_around_reasons) + 1)
+            if self.core.phase is Phase.ABORTED:
+                raise FailsafeError(self.core.fault or "landing plan failed")
+            # the core aborts itself when no contact is sensed within its bound (a loop fault here)
+            try:
+                await self._wait_for(lambda: self.core.phase in (Phase.CUT, Phase.GO_AROUND),
+                                     cfg.mission.landing_duration_s + cfg.mission.touchdown_timeout_s
+                                     + self.core.max_contact_wait_s() + 1.0, "touchdown", poll_s=0.01)
+            except FailsafeError:
+                self._handover_land = self.core.go_around_exhausted
+                raise
+            if self.core.phase is Phase.CUT:
+                return
+            n = len(self.core.go_around_reasons)
+            reason = self.core.go_around_reasons[-1]
+            climb = self.core.climb
+            self.rec.log("/mission/event", self.clock.now_ns(),
+                         {"event": "go_around", "reason": reason, "go_around": n,
+                          "retries": cfg.goaround.retries,
+                          "height_m": climb.h0_m if climb is not None else math.nan,
+                          "climb_to_m": climb.h1_m if climb is not None else math.nan})
+            log.warning("go-around %d of %d: %s", n, cfg.goaround.retries, reason)
+            self._set_state("go_around", reason=reason, go_around=n)
+            climb_s = (climb.t_end_s if climb is not None else 0.0) + 5.0
+            await self._wait_for(lambda: self.core.phase is Phase.HOLD, climb_s,
+                                 "the go-around climb back to the start height")
+            self._set_state("settle", seconds=cfg.mission.settle_s, after_go_around=n)
+            await self._watch(max(0.0, cfg.mission.settle_s - lead_s))
 
     async def _plan_landing(self, lead_s: float) -> None:
         """Plan the landing off the control tick and install it at t0.
@@ -556,7 +592,7 @@ class Mission:
         await self._stop_loop()
         if self.state in ("touchdown", "disarmed"):
             return
-        sub = PX4_AUTO_LAND if self.cfg.failsafe.abort_action == "land" else PX4_AUTO_LOITER
+        sub = PX4_AUTO_LAND if self.cfg.failsafe.abort_action == "land" or self._handover_land else PX4_AUTO_LOITER
         for attempt in range(3):
             st = self.link.status
             if st is None or not st.armed:

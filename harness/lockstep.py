@@ -115,7 +115,7 @@ def _truth_euler(sim) -> tuple[float, float, float]:
 
 ByteFilter = Callable[[bytes, float], "bytes | None"]
 
-_PHASE_CODE = {Phase.HOLD: 0, Phase.LANDING: 1, Phase.CUT: 2}
+_PHASE_CODE = {Phase.HOLD: 0, Phase.LANDING: 1, Phase.CUT: 2, Phase.GO_AROUND: 3}
 _NAN3 = (math.nan,) * 3
 
 

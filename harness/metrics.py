@@ -41,6 +41,9 @@ def compute_metrics(mres: MissionResult, truth: dict[str, Any], tr: dict[str, np
         "estimator_rejected": sum(mres.rejected.values()),
         "latency_estimate_ms": None if mres.latency_estimate_s is None else float(mres.latency_estimate_s) * 1e3,
         "latency_used_ms": None if mres.latency_used_s is None else float(mres.latency_used_s) * 1e3,
+        # go-arounds before the final touchdown or hand-over (the campaign's first-attempt success
+        # reads "go_arounds"); the reasons joined by " | " (a CSV cell)
+        "go_arounds": mres.go_arounds, "go_around_reasons": " | ".join(mres.go_around_reasons),
     }
     t = tr.get("t", np.zeros(0))
     if mres.t0_s is not None and mres.tf_s is not None and t.size:

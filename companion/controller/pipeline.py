@@ -336,6 +336,27 @@ class Controller:
         self._plan = None
         self._install(plans, float(t_s), 0, lateral)
 
+    def retarget_height(self, height_m: float) -> None:
+        """Move the height target of the hold in force to ``height_m`` (m), keeping everything else.
+
+        Cheap (two list entries; a go-around's climb calls it every tick): the stationary hold law's
+        feed-forward is linear in its target (``ff = ff_per_y y``). Only while holding (after
+        :meth:`hold`, no plan in force).
+
+        Raises
+        ------
+        PlanError
+            A landing plan is in force, or ``height_m`` is not finite.
+        """
+        if self._plan is not None or self._n != 0:
+            raise PlanError("retarget_height: only while holding (a landing plan is in force)")
+        if not math.isfinite(height_m):
+            raise PlanError(f"retarget_height: expected a finite height, got {height_m!r}")
+        ff = float(self._design.stationary[CHANNELS[0]].ff_per_y[0, 0]) * height_m
+        ch = self._ch[0]
+        ch.ff = [ff, ff]
+        ch.yr = [height_m, height_m]
+
     def plan(self, estimate: StateEstimate, t0_s: float) -> LandingPlan:
         """Plan the landing from the estimate's outputs, starting at ``t0_s``, and sweep the LQT.
 
