@@ -392,7 +392,7 @@ class FlightCore:
         rej = e.rejected["range_invalid"] + e.rejected["range_out_of_limits"] - self._range_rejects0
         x = ga.Approach(tracking or self._plan_problem, range_age, rej, committing)
         if committing:
-            x = ga.Approach(x.tracking_fault, range_age, rej, True, *self._predict_touchdown(est, t_s))
+            x = ga.Approach(x.tracking_fault, range_age, rej, True, *self._predict_touchdown(est, t_s, y_ref))
             self.commit_state = {"t_s": t_s, "above_td_m": above, "sink_m_s": -est.vz_up_m_s,
                                  "attitude_error_rad": x.attitude_error_rad, "normal_speed_m_s": x.normal_speed_m_s,
                                  "tangential_speed_m_s": x.tangential_speed_m_s,
@@ -402,22 +402,24 @@ class FlightCore:
             self.committed = True
         return reason
 
-    def _predict_touchdown(self, est: StateEstimate, t_s: float) -> tuple[float, float, float, float]:
-        """The touchdown state predicted at the commit point (once per landing: the nominal closed
-        loop over the plan's remaining rows, ~0.1 s of the 4 s): attitude error to the slope
-        (roll, pitch), normal speed (the plan's final sink + the vertical speed error now, along
-        the normal), speed along the slope and distance from the landing point (lateral mode: the
-        coupled axes' predicted position and velocity errors at tf; else the current ones)."""
-        pred = self.controller.predicted_touchdown_error()
-        att = max(abs(pred[1]), abs(pred[2])) if pred is not None else 0.0
+    def _predict_touchdown(self, est: StateEstimate, t_s: float,
+                           y_ref: tuple[float, ...]) -> tuple[float, float, float, float]:
+        """The touchdown state predicted on the commit tick from how the plan is being tracked
+        (cheap: the errors now, carried to ``tf`` undamped, which the closed loop only shrinks):
+        attitude error (max roll / pitch tracking error; the reference ends at the slope
+        attitude), normal speed (the plan's final sink + the vertical speed error now, along the
+        normal), speed along the slope and distance from the landing point (lateral mode: the
+        planned values at tf + the axes' errors now; else the current horizontal ones)."""
+        att = max(abs(est.roll_rad - y_ref[1]) if math.isfinite(y_ref[1]) else 0.0,
+                  abs(est.pitch_rad - y_ref[2]) if math.isfinite(y_ref[2]) else 0.0)
         plan = self.controller.current_plan
         _h, dh, _ = plan.reference.segments[0].evaluate(t_s)
         cos_t = math.cos(self._slope_tilt)
         vn = (plan.reference.touchdown_sink_m_s + abs(est.vz_up_m_s - float(np.ravel(dh)[0]))) * cos_t
-        lat = self.controller.lateral_touchdown_prediction()
+        lat = self.controller.lateral_tracking()
         if lat is not None:
-            vt = math.hypot(*(v for _p, v in lat.values()))
-            lp = math.hypot(*(p for p, _v in lat.values()))
+            vt = math.hypot(*(v_tf + ev for _ep, ev, _p_tf, v_tf in lat.values()))
+            lp = math.hypot(*(p_tf + ep for ep, _ev, p_tf, _v_tf in lat.values()))
         else:
             v = est.vel_ned_m_s
             vt = math.hypot(v[0], v[1]) / max(cos_t, 0.5)

@@ -430,6 +430,22 @@ class Controller:
             out[ax] = (float(x[0] - law.pos_ref[-1]), float(x[1] - law.vel_ref[-1]))
         return out
 
+    def lateral_tracking(self) -> dict[str, tuple[float, float, float, float]] | None:
+        """Lateral mode with a plan: per axis the filters' position and velocity error against the
+        plan's row now, and the planned position and velocity at ``tf`` (m, m/s; heading frame).
+
+        Cheap (no prediction over the remaining rows, unlike :meth:`lateral_touchdown_prediction`):
+        for a per-tick check on the control thread. None while holding.
+        """
+        if self._lateral_laws is None or self._plan is None or not self._init:
+            return None
+        out = {}
+        for ax, law, lat in zip(AXES, self._lateral_laws, self._lat):
+            i = min(self._idx, law.pos_ref.shape[0] - 1)
+            out[ax] = (lat.x1 - float(law.pos_ref[i]), lat.x2 - float(law.vel_ref[i]),
+                       float(law.pos_ref[-1]), float(law.vel_ref[-1]))
+        return out
+
     # ------------------------------------------------------------------ filters
     def _warm_start(self, est: StateEstimate) -> None:
         self._yaw_raw = self._yaw_unw = est.yaw_rad

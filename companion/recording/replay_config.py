@@ -56,6 +56,9 @@ def build_config(run: RecordedRun, overrides: dict[str, Any] | None = None,
     else:
         raise ReplayError(f"{run.path}: no config_json metadata in the log "
                           "(not recorded by companion fly/demo?); pass --config FILE")
+    if base and "goaround" not in base:
+        # recorded before go-arounds existed: that flight had none (a tracking fault aborted it)
+        base["goaround"] = {"retries": 0}
     data = copy.deepcopy(base)
     if config_file is not None:
         _merge(data, read_toml_file(config_file))
