@@ -13,20 +13,13 @@ import pytest
 
 from companion.config import load_config
 from harness.lockstep import DemoOptions, LockstepRun
+from mavcommon.codec import frame_msg_id
 from sitl.commander import Mode
 
 DISTANCE_SENSOR = 132
 
 #: four lockstep missions of 5-14 s simulated each: ~30 s together on this machine
 pytestmark = pytest.mark.slow
-
-
-def _msg_id(frame: bytes) -> int:
-    if frame[:1] == b"\xfd" and len(frame) >= 10:
-        return frame[7] | frame[8] << 8 | frame[9] << 16
-    if frame[:1] == b"\xfe" and len(frame) >= 6:
-        return frame[5]
-    return -1
 
 
 def _run(cfg_over=None, **kw):
@@ -80,7 +73,7 @@ def test_goaround_after_a_rangefinder_dropout_lands_on_the_second_approach():
             win.append(run.sim_ns * 1e-9)
 
     def drop(frame: bytes, t: float):
-        return None if (win and win[0] <= t < win[0] + 0.5 and _msg_id(frame) == DISTANCE_SENSOR) else frame
+        return None if (win and win[0] <= t < win[0] + 0.5 and frame_msg_id(frame) == DISTANCE_SENSOR) else frame
     run, res = _run(downlink_filter=drop, on_step=start)
     assert res.mission.ok, res.mission.reason
     assert res.metrics["go_arounds"] == 1
@@ -99,7 +92,7 @@ def test_goaround_every_approach_failing_ends_in_px4_land_after_the_retries():
 
     def drop(frame: bytes, t: float):
         hit = any(a <= t < a + 0.5 for a in wins.values())
-        return None if (hit and _msg_id(frame) == DISTANCE_SENSOR) else frame
+        return None if (hit and frame_msg_id(frame) == DISTANCE_SENSOR) else frame
     run, res = _run(downlink_filter=drop, on_step=start)
     assert not res.mission.ok
     assert len(wins) == 3                                      # three approaches flown
