@@ -183,8 +183,8 @@ class FlightCore:
             self.t0_s = float(plan.t0_s)
             self.tf_s = float(plan.tf_s)
             self.phase = Phase.LANDING
-            if self.cfg.goaround.enabled:
-                self._arm_go_around(plan)
+            if self.cfg.goaround.enabled and hasattr(plan, "reference") and hasattr(self.controller, "retarget_height"):
+                self._arm_go_around(plan)   # (a stand-in controller without plans' references: no go-around)
         elif name == "rewarm":
             # once PX4 is in OFFBOARD our setpoints drive the vehicle: restart the observer and
             # RC from the current estimate (before, they compared the plant with ignored inputs)
