@@ -392,9 +392,10 @@ class FlightCore:
         rej = e.rejected["range_invalid"] + e.rejected["range_out_of_limits"] - self._range_rejects0
         x = ga.Approach(tracking or self._plan_problem, range_age, rej, committing)
         if committing:
-            x = ga.Approach(x.tracking_fault, range_age, rej, True, *self._predict_touchdown(est, t_s, y_ref))
-            self.commit_state = {"t_s": t_s, "above_td_m": above, "sink_m_s": -est.vz_up_m_s,
-                                 "attitude_error_rad": x.attitude_error_rad, "normal_speed_m_s": x.normal_speed_m_s,
+            att, vn, vt, lp = self._predict_touchdown(est, t_s, y_ref)
+            x = ga.Approach(x.tracking_fault, range_age, rej, True, vn, vt, lp)
+            self.commit_state = {"t_s": t_s, "t_to_tf_s": (self.tf_s or t_s) - t_s, "above_td_m": above,
+                                 "sink_m_s": -est.vz_up_m_s, "attitude_error_rad": att, "normal_speed_m_s": vn,
                                  "tangential_speed_m_s": x.tangential_speed_m_s,
                                  "landing_point_error_m": x.landing_point_error_m}
         reason = ga.assess(self.cfg.goaround, x)
@@ -406,8 +407,8 @@ class FlightCore:
                            y_ref: tuple[float, ...]) -> tuple[float, float, float, float]:
         """The touchdown state predicted on the commit tick from how the plan is being tracked
         (cheap: the errors now, carried to ``tf`` undamped, which the closed loop only shrinks):
-        attitude error (max roll / pitch tracking error; the reference ends at the slope
-        attitude), normal speed (the plan's final sink + the vertical speed error now, along the
+        attitude error (max roll / pitch tracking error; recorded, not judged: see
+        :mod:`companion.goaround`), normal speed (the plan's final sink + the vertical speed error now, along the
         normal), speed along the slope and distance from the landing point (lateral mode: the
         planned values at tf + the axes' errors now; else the current horizontal ones)."""
         att = max(abs(est.roll_rad - y_ref[1]) if math.isfinite(y_ref[1]) else 0.0,
@@ -440,7 +441,7 @@ class FlightCore:
                                           g.climb_speed_m_s)
         # level, over the landing point (lateral hold), at the climb reference's height
         self.controller.hold(est, level=True, t_s=t_s)
-        self.controller.retarget_height(est.height_m)
+        self.controller.retarget_height(*self.climb.at(t_s))
         self.phase = Phase.GO_AROUND
         self.commit, self.committed = None, False
         self.td_state, self.td_diag = td.TouchdownState(), None
@@ -453,8 +454,8 @@ class FlightCore:
         the profile ended with the vehicle at the start height, at rest."""
         c = self.climb
         assert c is not None
-        h, _v = c.at(t_s)
-        self.controller.retarget_height(h)
+        h, v = c.at(t_s)
+        self.controller.retarget_height(h, v)
         if (c.done(t_s) and abs(est.height_m - c.h1_m) <= self.cfg.goaround.arrive_tolerance_m
                 and abs(est.vz_up_m_s) < 0.1):
             self.climb = None

@@ -33,9 +33,12 @@ point the landing continues as without go-around (touchdown detector, no free fa
 Before it, every tick (:func:`assess`, a few float comparisons): the tracking error beyond the
 failsafe bounds (``failsafe.max_height_error_m`` / ``max_attitude_error_deg``, the core's tracking
 check), the rangefinder silent for longer than ``max_range_gap_s`` or rejecting samples, and, on
-the tick that commits, the touchdown state predicted from the current one (attitude tracking
-error, speed along the slope normal and along the slope, distance from the landing point) against
-the success bounds. Any of them: go around (:class:`ClimbProfile`: from the current height and
+the tick that commits, the touchdown state predicted from how the plan is tracked then (speed
+along the slope normal and along the slope, distance from the landing point) against the success
+bounds. Not the attitude there: in a 40-run campaign batch (``companion campaign --runs 40 --seed
+1``) six landings 54-120 mrad off their attitude reference at the commit tick still touched down
+within the 50 mrad bound (the attitude loop removes it in the ~0.4 s left; judging it there made
+go-arounds of good landings); larger attitude errors are the tracking check's (15 deg). Any of them: go around (:class:`ClimbProfile`: from the current height and
 vertical speed to the start height at the landing point, levelled), hold, re-plan, try again; at
 most ``retries`` times, then PX4's Land.
 """
@@ -67,8 +70,6 @@ class GoAroundConfig:
                                                 # commit point -> go around (15 samples at 50 Hz; stale is 1 s)
     max_range_rejects: int = 5                  # rangefinder samples rejected (invalid / out of limits) during
                                                 # one approach before the commit point -> go around
-    max_attitude_error_rad: float = 0.05        # rad, predicted at the commit point: |attitude - reference|
-                                                # (the campaign's success bound: attitude error to the normal)
     max_normal_speed_m_s: float = 0.5           # m/s, predicted touchdown speed along the slope normal (success bound)
     max_tangential_speed_m_s: float = 0.5       # m/s, along the slope (success bound)
     max_landing_point_error_m: float = 0.5      # m, horizontal distance from the landing point (success bound)
@@ -81,7 +82,7 @@ class GoAroundConfig:
             raise ConfigError(f"goaround.retries = {self.retries!r}: allowed range [0, 10] (an integer)")
         for name, lo, hi in (("clearance_margin_m", 0.0, 1.0), ("climb_accel_fraction", 0.05, 1.0),
                              ("climb_speed_m_s", 0.05, 3.0), ("arrive_tolerance_m", 0.005, 0.5),
-                             ("max_range_gap_s", 0.02, 5.0), ("max_attitude_error_rad", 0.001, 1.0),
+                             ("max_range_gap_s", 0.02, 5.0),
                              ("max_normal_speed_m_s", 0.01, 5.0), ("max_tangential_speed_m_s", 0.01, 5.0),
                              ("max_landing_point_error_m", 0.01, 10.0)):
             v = getattr(self, name)
@@ -163,7 +164,6 @@ class Approach:
     range_age_s: float               # newest sample (PX4 clock) minus the newest rangefinder sample
     range_rejects: int               # rangefinder samples rejected since the approach began
     committing: bool                 # this tick reaches the commit point: check the predicted touchdown
-    attitude_error_rad: float = 0.0  # max |roll - ref|, |pitch - ref|
     normal_speed_m_s: float = 0.0    # |v . n|
     tangential_speed_m_s: float = 0.0
     landing_point_error_m: float = 0.0
@@ -179,9 +179,6 @@ def assess(cfg: GoAroundConfig, x: Approach) -> str | None:
         return f"estimate degraded: {x.range_rejects} rangefinder samples rejected"
     if not x.committing:
         return None
-    if x.attitude_error_rad > cfg.max_attitude_error_rad:
-        return (f"predicted touchdown: attitude error {x.attitude_error_rad * 1e3:.0f} mrad "
-                f"> {cfg.max_attitude_error_rad * 1e3:.0f} mrad")
     if x.normal_speed_m_s > cfg.max_normal_speed_m_s:
         return f"predicted touchdown: normal speed {x.normal_speed_m_s:.2f} m/s > {cfg.max_normal_speed_m_s:.2f} m/s"
     if x.tangential_speed_m_s > cfg.max_tangential_speed_m_s:

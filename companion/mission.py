@@ -98,6 +98,7 @@ class MissionResult:
     latency_used_s: float | None = None        # the latency the landing flew with (frozen at its plan)
     go_arounds: int = 0                        # go-arounds flown before the final touchdown (or hand-over)
     go_around_reasons: list[str] = field(default_factory=list)
+    commit: dict[str, float] | None = None     # the last approach at its commit point (companion.goaround)
 
     @property
     def ok(self) -> bool:
@@ -302,6 +303,7 @@ class Mission:
             result.rejected = dict(self.core.estimator.rejected)
             result.go_arounds = len(self.core.go_around_reasons)
             result.go_around_reasons = list(self.core.go_around_reasons)
+            result.commit = self.core.commit_state
             result.latency_estimate_s = self.core.latency_estimate_s
             result.latency_used_s = self.core.latency_used_s
         return result

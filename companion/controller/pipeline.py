@@ -336,11 +336,14 @@ class Controller:
         self._plan = None
         self._install(plans, float(t_s), 0, lateral)
 
-    def retarget_height(self, height_m: float) -> None:
-        """Move the height target of the hold in force to ``height_m`` (m), keeping everything else.
+    def retarget_height(self, height_m: float, rate_m_s: float = 0.0) -> None:
+        """Move the height target of the hold in force to ``height_m`` (m), moving at ``rate_m_s``
+        (m/s, up), keeping everything else.
 
         Cheap (two list entries; a go-around's climb calls it every tick): the stationary hold law's
-        feed-forward is linear in its target (``ff = ff_per_y y``). Only while holding (after
+        feed-forward is linear in its target (``ff = ff_per_y y``), and the rate enters as the
+        velocity state's reference (``+ k2 rate``: the law then feeds back the velocity error, a
+        moving target is tracked without the lag ``rate k2 / k1``). Only while holding (after
         :meth:`hold`, no plan in force).
 
         Raises
@@ -350,10 +353,10 @@ class Controller:
         """
         if self._plan is not None or self._n != 0:
             raise PlanError("retarget_height: only while holding (a landing plan is in force)")
-        if not math.isfinite(height_m):
-            raise PlanError(f"retarget_height: expected a finite height, got {height_m!r}")
-        ff = float(self._design.stationary[CHANNELS[0]].ff_per_y[0, 0]) * height_m
+        if not (math.isfinite(height_m) and math.isfinite(rate_m_s)):
+            raise PlanError(f"retarget_height: expected a finite height and rate, got {height_m!r}, {rate_m_s!r}")
         ch = self._ch[0]
+        ff = float(self._design.stationary[CHANNELS[0]].ff_per_y[0, 0]) * height_m + ch.k2[0] * rate_m_s
         ch.ff = [ff, ff]
         ch.yr = [height_m, height_m]
 

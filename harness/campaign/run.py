@@ -407,6 +407,11 @@ def finish_row(row: dict[str, Any], task: RunTask, res: DemoResult | None, truth
     for k in TRUTH_EXTRAS:
         val = truth.get(k)
         row[k] = val if isinstance(val, (int, float, str, bool)) or val is None else str(val)
+    commit = res.mission.commit if res is not None else None
+    for k in ("t_to_tf_s", "above_td_m", "sink_m_s", "attitude_error_rad", "normal_speed_m_s",
+              "tangential_speed_m_s", "landing_point_error_m"):
+        # the (last) approach at its go-around commit point: what the go-around judged there
+        row[f"commit_{k}"] = commit.get(k, math.nan) if commit else math.nan
     legs = truth.get("legs_in_contact")
     row["legs_in_contact_end"] = sum(bool(x) for x in legs) if legs is not None else None
     td, t_all = truth.get("touchdown_time_s"), truth.get("all_legs_contact_time_s")

@@ -68,14 +68,13 @@ def _approach(**kw):
 def test_assess_goes_around_for_each_reason_and_not_for_a_good_approach():
     cfg = ga.GoAroundConfig()
     assert ga.assess(cfg, _approach()) is None
-    assert ga.assess(cfg, _approach(committing=True, attitude_error_rad=0.002, normal_speed_m_s=0.15,
-                                    tangential_speed_m_s=0.03, landing_point_error_m=0.01)) is None
+    assert ga.assess(cfg, _approach(committing=True, normal_speed_m_s=0.15, tangential_speed_m_s=0.03,
+                                    landing_point_error_m=0.01)) is None
     assert ga.assess(cfg, _approach(tracking_fault="roll 20°")) == "roll 20°"
     assert "no rangefinder sample for 400 ms" in ga.assess(cfg, _approach(range_age_s=0.4))
     assert "6 rangefinder samples rejected" in ga.assess(cfg, _approach(range_rejects=6))
     # the predicted touchdown is judged only on the committing tick
-    assert ga.assess(cfg, _approach(attitude_error_rad=0.2)) is None
-    assert "attitude error 200 mrad" in ga.assess(cfg, _approach(committing=True, attitude_error_rad=0.2))
+    assert ga.assess(cfg, _approach(normal_speed_m_s=0.6)) is None
     assert "normal speed 0.60" in ga.assess(cfg, _approach(committing=True, normal_speed_m_s=0.6))
     assert "along the slope 0.70" in ga.assess(cfg, _approach(committing=True, tangential_speed_m_s=0.7))
     assert "0.80 m from the landing point" in ga.assess(cfg, _approach(committing=True, landing_point_error_m=0.8))
