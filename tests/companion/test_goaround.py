@@ -117,3 +117,38 @@ def test_goaround_config_rejects_bad_values_naming_the_key():
     with pytest.raises(ConfigError, match="goaround.max_range_gap_s"):
         load_config(None, {"goaround.max_range_gap_s": float("nan")})
     assert load_config(None, {"goaround.retries": 0}).goaround.retries == 0
+
+
+def _controller():
+    from companion.core import FlightCore
+    return FlightCore(load_config()).controller
+
+
+def _est(h: float):
+    from companion.types import StateEstimate
+    return StateEstimate(1.0, h, 0.0, 0.0, 0.0, 0.0, (0.0, 0.0, 0.0), (0.05, -0.02, -h), (0.0, 0.0, 0.0))
+
+
+def test_controller_retarget_height_is_the_hold_at_that_height_and_leads_a_moving_target():
+    est = _est(1.0)
+    a, b, c = _controller(), _controller(), _controller()
+    for ctl in (a, b, c):
+        ctl.step(est, 0.0)                       # warm start, holding here
+    a.hold(est, t_s=0.004)
+    a.retarget_height(1.3)
+    b.hold(_est(1.3), t_s=0.004)                 # the same hold, built from scratch at 1.3 m
+    c.hold(est, t_s=0.004)
+    c.retarget_height(1.3, 0.4)                  # climbing at 0.4 m/s through 1.3 m
+    sa, da = a.step(est, 0.004)
+    sb, db = b.step(est, 0.004)
+    sc, _ = c.step(est, 0.004)
+    assert da.y_ref[0] == db.y_ref[0] == 1.3
+    assert sa == sb
+    assert sc.thrust_norm > sa.thrust_norm       # the velocity error (0.4 m/s below the target's) adds thrust
+    assert a.lateral_tracking() is None          # holding: no plan to track
+    from companion.controller.config import PlanError
+    a.plan(est, 0.1)
+    with pytest.raises(PlanError, match="only while holding"):
+        a.retarget_height(1.0)
+    lat = a.lateral_tracking()
+    assert set(lat) == {"forward", "right"} and all(len(v) == 4 and all(map(math.isfinite, v)) for v in lat.values())
