@@ -272,11 +272,14 @@ class LateralAxis:
 
     State as :class:`Channel`, plus ``w_prev`` (the previous tick's thrust-direction acceleration).
     Law rows (from :meth:`load`): the coupled law's position, velocity and disturbance gains
-    ``kp, kv, kd``, the thrust acceleration ``g`` and the planned position ``pr``.
+    ``kp, kv, kd``, the thrust acceleration ``g``, the planned position ``pr`` and velocity ``pv``,
+    and the tilt the law spends per unit position / velocity deviation ``tp, tv``
+    (:func:`~.lateral.correction_tilt`; empty without them); ``op, ov`` the deviation the tilt
+    budget has accepted (:meth:`bounded_correction`).
     """
 
     __slots__ = ("obs_c", "pred_c", "rc_c", "x1", "x2", "z1", "z2", "m0", "m1", "yp", "vr", "w_prev",
-                 "kp", "kv", "kd", "g", "pr", "obs", "rc", "drag")
+                 "kp", "kv", "kd", "g", "pr", "pv", "tp", "tv", "op", "ov", "obs", "rc", "drag")
 
     def __init__(self, obs: Observer, rc: RobustCompensator, drag: float) -> None:
         self.obs, self.rc, self.drag = obs, rc, float(drag)
@@ -300,17 +303,63 @@ class LateralAxis:
         self.kd: list[float] = []
         self.g: list[float] = []
         self.pr: list[float] = []
+        self.pv: list[float] = []
+        self.tp: list[float] = []
+        self.tv: list[float] = []
+        self.op = self.ov = 0.0      # deviation accepted by the tilt budget (m, m/s): bounded_correction
 
-    def load(self, law_gains: np.ndarray, g_acc: np.ndarray, pos_ref: np.ndarray) -> None:
-        """Rows of a coupled law: ``law_gains`` (rows, 5) over the state ``(p, v, angle, rate, d)``."""
+    def load(self, law_gains: np.ndarray, g_acc: np.ndarray, pos_ref: np.ndarray,
+             vel_ref: np.ndarray | None = None, tilt_per_pos: np.ndarray | None = None,
+             tilt_per_vel: np.ndarray | None = None) -> None:
+        """Rows of a coupled law: ``law_gains`` (rows, 5) over the state ``(p, v, angle, rate, d)``;
+        with ``vel_ref`` and the tilt rows (:class:`~.lateral.AxisLaw`) the correction can be bounded."""
         self.kp = law_gains[:, _POS].tolist()
         self.kv = law_gains[:, _VEL].tolist()
         self.kd = law_gains[:, _DIST].tolist()
         self.g = np.asarray(g_acc, dtype=float).tolist()
         self.pr = np.asarray(pos_ref, dtype=float).tolist()
+        ok = vel_ref is not None and tilt_per_pos is not None and tilt_per_vel is not None
+        self.pv = np.asarray(vel_ref, dtype=float).tolist() if ok else []
+        self.tp = np.asarray(tilt_per_pos, dtype=float).tolist() if ok else []
+        self.tv = np.asarray(tilt_per_vel, dtype=float).tolist() if ok else []
+        self.op = self.ov = 0.0
+
+    def bounded_correction(self, i: int, budget_rad: float, dt_s: float) -> float:
+        """Rate command (rad/s) to add to row ``i``'s law so that the correction it commands stays
+        within ``budget_rad`` of tilt: a reference governor on the plan.
+
+        The law acts on the deviation from the plan *less an accepted offset* ``(op, ov)``. When the
+        tilt the law would spend on that deviation (:func:`~.lateral.correction_tilt`, the peak of
+        its own closed loop) exceeds the budget, the excess (the fraction ``1 - s``,
+        :func:`~.lateral.correction_scale`) moves into the offset, which from then on coasts as
+        the vehicle would without attitude change (``op' = ov``, ``ov' = -drag ov``): the law never
+        sees it again, so the attitude it commands for the part it corrects stays within the
+        budget (on the linear model) however long the deviation persists. The landing point and
+        the along-slope speed give way by the offset. 0.0 while nothing was accepted (bit for bit
+        the plain law) or without tilt rows.
+        """
+        if not self.tp:
+            return 0.0
+        op, ov = self.op, self.ov
+        if op or ov:
+            decay = math.exp(-self.drag * dt_s)
+            op += ov * (dt_s if self.drag == 0.0 else (1.0 - decay) / self.drag)
+            ov *= decay
+        e_p = self.x1 - self.pr[i] - op
+        e_v = self.x2 - self.pv[i] - ov
+        need = self.tp[i] * abs(e_p) + self.tv[i] * abs(e_v)
+        if need > budget_rad:
+            f = 1.0 - budget_rad / need
+            op += f * e_p
+            ov += f * e_v
+        self.op, self.ov = op, ov
+        if not (op or ov):
+            return 0.0
+        return self.kp[i] * op + self.kv[i] * ov
 
     def warm(self, p: float, v: float, w: float) -> None:
         self.x1, self.x2 = p, v
+        self.op = self.ov = 0.0
         r = self.rc.order
         z = np.zeros(2)
         z[:r] = rc_warm_state(self.rc, v, self.drag * v)     # steady state with delta_hat = 0

@@ -355,8 +355,21 @@ class LateralConfig:
     correction_deadline_s : float
         The landing-point and velocity weights act on the state this long before the attitude
         match; from then on the attitude has ``q_att_matched`` (>= 0, s).
-    hold_q_pos_1_m2_s, hold_q_vel_1_m2_s3, hold_q_att_1_rad2_s, hold_q_rate_s_rad2, hold_r_s_rad2 : float
-        Stationary position hold before ``t0`` (and without a plan).
+    max_correction_tilt_rad : float
+        Tilt budget of the landing-point and velocity correction, rad (> 0; ``inf``: unbounded): the
+        law acts on the part of the deviation from the plan that it corrects with at most this
+        much attitude away from the planned one (:func:`~.lateral.correction_tilt`, from the
+        law's own closed loop); the rest is left, and the landing point and along-slope speed give
+        way instead of the attitude. The terminal weights make a deviation found late cost a large
+        tilt: on PX4 SIH, whose EKF velocity is 0.3-0.5 m/s off the truth and off its own position
+        for seconds, 0.3 m found 1 s before tf took 14-20 deg and the tracking failsafe
+        (``failsafe.max_attitude_error_deg``, 15 deg) aborted 2 of 6 landings. Default 0.07 rad
+        (4 deg): that failsafe limit less what else moves the attitude off its reference on such
+        a vehicle (the EKF's own attitude error, 2-4 deg on SIH; the lateral RC's feed-forward as
+        the velocity error changes, 3-5 deg; the rate loop's overshoot beyond the model) with
+        margin. Lockstep SITL (exact estimate) spends at most ~1 deg of it (0.44 deg at 10 deg, 0.95 deg
+        at 20 deg and 2 m/s wind): the budget never binds there. To measure it on a vehicle: fly
+        ``companion fly`` and read the ``/control/diag`` attitude errors against their reference.
     match_window_s : float
         The attitude equals the slope attitude (rate command 0) over ``[tf - match_window, tf]``, s
         (> 0): the legs stay clear until then (pitfall 12); the approach arrives moving uphill at
@@ -468,6 +481,7 @@ class LateralConfig:
     s_att_1_rad2: float = 100.0
     s_rate_s2_rad2: float = 1.0
     correction_deadline_s: float = 0.2
+    max_correction_tilt_rad: float = 0.07
     hold_q_pos_1_m2_s: float = 4.0
     hold_q_vel_1_m2_s3: float = 2.0
     hold_q_att_1_rad2_s: float = 10.0
@@ -530,6 +544,10 @@ class LateralConfig:
             set_(self, "att_rc_f_rad_s", _positive("lateral.att_rc_f_rad_s", self.att_rc_f_rad_s))
         if self.rc_order > 2:
             raise ConfigError(f"lateral.rc_order: expected 1 or 2, got {self.rc_order!r}")
+        tb = self.max_correction_tilt_rad
+        if isinstance(tb, bool) or not isinstance(tb, (int, float, np.floating, np.integer)) or not tb > 0.0:
+            raise ConfigError(f"lateral.max_correction_tilt_rad: expected a number > 0 (inf: unbounded), got {tb!r}")
+        set_(self, "max_correction_tilt_rad", float(tb))
 
 
 @dataclass(frozen=True, slots=True)

@@ -80,6 +80,8 @@ __all__ = [
     "HoldLaw",
     "hold_law",
     "hold_rows",
+    "correction_tilt",
+    "correction_scale",
 ]
 
 AXES: tuple[str, str] = ("forward", "right")   # driven by pitch, by roll
@@ -458,6 +460,11 @@ class AxisLaw:
     b : (N + 2,) ndarray
         Coupling of the nominal linearisation per row, m/s^2/rad.
     plan : AxisPlan or None
+    tilt_per_pos, tilt_per_vel : (N + 2,) ndarray or None
+        Largest attitude deviation from the plan (rad) that the law commands, over the rest of the
+        horizon, to correct a unit position (per m) or velocity (per m/s) deviation found at that
+        row (:func:`correction_tilt`; 0 in the pre and post rows, which do not correct toward the
+        touchdown point).
     """
 
     gains: np.ndarray
@@ -468,6 +475,8 @@ class AxisLaw:
     g_acc: np.ndarray
     b: np.ndarray
     plan: AxisPlan | None = None
+    tilt_per_pos: np.ndarray | None = None
+    tilt_per_vel: np.ndarray | None = None
 
     @property
     def n_steps(self) -> int:
@@ -536,6 +545,74 @@ class LawWeights:
     lead_steps: float = 0.0
 
 
+def correction_tilt(ad: np.ndarray, bd: np.ndarray, gains: np.ndarray, *,
+                    block: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """Tilt the law spends on a position or velocity deviation: the largest ``|angle - plan|`` over
+    the rest of the horizon after a unit deviation of ``p`` (or ``v``) at step ``k``, on the
+    linearised closed loop ``dx_{k+1} = (A_k - B_k K_k) dx_k`` (no disturbance deviation).
+
+    The law is linear, so a deviation ``(e_p, e_v)`` at step ``k`` makes the attitude leave its plan
+    by at most ``tilt_p[k] |e_p| + tilt_v[k] |e_v|``. Late in the landing a small deviation costs a
+    large tilt (the terminal weights demand it gone by the correction deadline): what
+    :func:`correction_scale` bounds.
+
+    Exact for deviations starting every ``block`` steps (each propagated block by block through
+    the products of the block's transition matrices: O(N^2 / block) work, ~30 ms for 1000 steps),
+    linearly interpolated in between.
+
+    Parameters
+    ----------
+    ad : (nb, N, 5, 5) ndarray
+    bd : (nb, N, 5) ndarray
+    gains : (nb, N, 5) ndarray
+        The law ``u = ff - gains @ x`` per step.
+    block : int
+        Start spacing, steps (>= 1).
+
+    Returns
+    -------
+    tilt_p, tilt_v : (nb, N) ndarray
+        rad per m, rad per m/s.
+    """
+    nb, n = gains.shape[:2]
+    m = ad[:, :, :4, :4] - bd[:, :, :4, None] * gains[:, :, None, :4]
+    nblk = -(-n // block)
+    pad = nblk * block - n
+    if pad:
+        m = np.concatenate([m, np.broadcast_to(np.eye(4), (nb, pad, 4, 4))], axis=1)
+    mb = m.reshape(nb, nblk, block, 4, 4)
+    # products within each block: prod[:, b, i] = M_{bB+i} ... M_{bB} (the block's first i + 1 steps)
+    prod = np.empty_like(mb)
+    prod[:, :, 0] = mb[:, :, 0]
+    for i in range(1, block):
+        prod[:, :, i] = mb[:, :, i] @ prod[:, :, i - 1]
+    ang_rows = np.swapaxes(prod[:, :, :, 2, :], 2, 3)    # (nb, nblk, 4, block): angle after i + 1 steps
+    step = np.swapaxes(prod[:, :, -1], 2, 3)             # the whole block, for row-vector states
+    s = np.zeros((nb, 2 * nblk, 4))                      # unit p, unit v deviations at each block start
+    peak = np.zeros((nb, 2 * nblk))
+    for b in range(nblk):
+        s[:, 2 * b, 0] = 1.0
+        s[:, 2 * b + 1, 1] = 1.0
+        act = s[:, :2 * b + 2]
+        np.maximum(peak[:, :2 * b + 2], np.abs(act @ ang_rows[:, b]).max(axis=2), out=peak[:, :2 * b + 2])
+        np.matmul(act, step[:, b], out=act)
+    k = np.arange(n, dtype=float)
+    kb = np.arange(nblk, dtype=float) * block
+    tilt_p = np.stack([np.interp(k, kb, peak[i, 0::2]) for i in range(nb)])
+    tilt_v = np.stack([np.interp(k, kb, peak[i, 1::2]) for i in range(nb)])
+    return tilt_p, tilt_v
+
+
+def correction_scale(tilt_p: float, tilt_v: float, e_p: float, e_v: float, budget_rad: float) -> float:
+    """Fraction of the position/velocity deviation ``(e_p, e_v)`` the law may act on so that the
+    attitude it commands for the correction stays within ``budget_rad`` of the plan
+    (:func:`correction_tilt`): 1 while ``tilt_p |e_p| + tilt_v |e_v| <= budget``, else
+    ``budget / that``. The deviation beyond it is left where it is: the landing point and
+    along-slope speed give way, the attitude at touchdown and the tracking margin do not."""
+    need = tilt_p * abs(e_p) + tilt_v * abs(e_v)
+    return 1.0 if need <= budget_rad else budget_rad / need
+
+
 def axis_laws(plans: list, discs: list, g_arr: np.ndarray, w: LawWeights, pre: list, post: list,
               post_angle: list) -> list:
     """Finite-horizon LQT about each plan (5 states, :func:`~.lqt.sweep_ltv_batch` on the
@@ -583,8 +660,10 @@ def axis_laws(plans: list, discs: list, g_arr: np.ndarray, w: LawWeights, pre: l
     sd = np.diag([w.s[0] * w.s_tf_fraction, w.s[1] * w.s_tf_fraction, w.s[2], w.s[3], 0.0])
     gains, ff = sweep_ltv_batch(ad, bd, qd, np.full(nb, w.r * dt), np.repeat(sd[None], nb, axis=0),
                                 np.stack([p.x for p in plans]), np.stack([p.u for p in plans]), cs)
+    tilt_p, tilt_v = correction_tilt(ad, bd, gains)
     out = []
     k = np.arange(n, dtype=float)
+    z1 = np.zeros(1)
     for i, plan in enumerate(plans):
         f = ff[i].copy()
         if w.lead_steps > 0.0:
@@ -597,7 +676,8 @@ def axis_laws(plans: list, discs: list, g_arr: np.ndarray, w: LawWeights, pre: l
                            np.concatenate([x[:1, 0], x[:-1, 0], x[-1:, 0]]),
                            np.concatenate([x[:1, 1], x[:-1, 1], x[-1:, 1]]),
                            np.concatenate([[g_arr[0]], g_arr, [g_arr[-1]]]),
-                           np.concatenate([[b[0]], b, [b[-1]]]), plan))
+                           np.concatenate([[b[0]], b, [b[-1]]]), plan,
+                           np.concatenate([z1, tilt_p[i], z1]), np.concatenate([z1, tilt_v[i], z1])))
     return out
 
 

@@ -169,6 +169,8 @@ class Controller:
             self.lateral_height_stationary = ld.height_stationary
             self._lat = [LateralAxis(ld.observers[ax], ld.compensators[ax], ld.drag) for ax in AXES]
             self._tap_att, self._tap_z = ld.tap_att, ld.tap_z
+            tb = config.lateral.max_correction_tilt_rad
+            self._tilt_budget: float | None = tb if math.isfinite(tb) else None
             # constants of the per-tick lateral measurement and slope rise
             self._lat_nh, self._gain_z, self._lat_cs, self._lat_g = ld.n_up, ld.gain_z, ld.heading_cs, ld.g
         self.reset()
@@ -299,7 +301,7 @@ class Controller:
             # the coupled laws replace the pitch (forward axis) and roll (right axis) channel laws
             for law, ci, lat in zip(lateral, _AXIS_CHANNELS, self._lat):
                 self._ch[ci].load_coupled(law)
-                lat.load(law.gains, law.g_acc, law.pos_ref)
+                lat.load(law.gains, law.g_acc, law.pos_ref, law.vel_ref, law.tilt_per_pos, law.tilt_per_vel)
         self._lqt = plans
         self._lateral_laws = lateral
         self._t0 = t0
@@ -575,6 +577,10 @@ class Controller:
                 u0a = ch0.ff[i] - ch0.k1[i] * h1 - ch0.k2[i] * h2
             u0c -= lf.kp[i] * lf.x1 + lf.kv[i] * lf.x2 + lf.kd[i] * df
             u0b -= lr.kp[i] * lr.x1 + lr.kv[i] * lr.x2 + lr.kd[i] * dr
+            budget = self._tilt_budget
+            if budget is not None:      # the correction toward the plan within the tilt budget
+                u0c += lf.bounded_correction(i, budget, self._dt)
+                u0b += lr.bounded_correction(i, budget, self._dt)
             u0a -= cz_now
         va, vb, vc, vd = ch0.vr, ch1.vr, ch2.vr, ch3.vr
         if self._rc_enabled:

@@ -437,3 +437,99 @@ def test_rewarm_restarts_filters_wound_up_by_ignored_setpoints() -> None:
     assert out[True] < 0.75 * out[False]
     with pytest.raises(ValueError):
         ctrl.rewarm(dataclasses.replace(plant.estimate(), valid=False))
+
+
+# ----------------------------------------------------------------------------- correction tilt budget
+def _closed_loop_peak(m: np.ndarray, k: int, e: np.ndarray) -> float:
+    """Largest |angle| after a deviation ``e`` at step ``k`` under ``x' = m[j] x`` (brute force)."""
+    x, peak = e.copy(), 0.0
+    for j in range(k, m.shape[0]):
+        x = m[j] @ x
+        peak = max(peak, abs(x[2]))
+    return peak
+
+
+def test_correction_tilt_is_the_laws_own_closed_loop_peak() -> None:
+    """On a landing plan's law: the tilt per unit position / velocity deviation equals the peak of
+    the linearised closed loop from that step (exact at the block starts, interpolated between),
+    and it grows toward the correction deadline (what makes late corrections steep)."""
+    from companion.controller.lateral import correction_tilt
+    ctrl = Controller(lateral_config(), Slope(math.radians(10)), GEAR)
+    plant = SlopePlant(slope_roll_deg=10.0, hover_true=0.5)
+    for k in range(100):
+        sp, _ = ctrl.step(plant.estimate(), k * DT)
+        plant.advance(sp)
+    plan = ctrl.plan(plant.estimate(), 100 * DT)
+    law = plan.lateral[1]                      # the right axis (roll)
+    ap = law.plan
+    disc = ctrl.lateral_discrete["right"]
+    gains = law.gains[1:-1]
+    ad = disc.ad0[None] + ap.b[:, None, None] * disc.ad1[None]
+    bd = disc.bd0[None] + ap.b[:, None] * disc.bd1[None]
+    m = ad[:, :4, :4] - bd[:, :4, None] * gains[:, None, :4]
+    tp, tv = correction_tilt(ad[None], bd[None], gains[None])
+    assert_allclose(tp[0], law.tilt_per_pos[1:-1])
+    assert_allclose(tv[0], law.tilt_per_vel[1:-1])
+    for k in (0, 250, 500, 700, 800):         # block starts (every 5 steps)
+        assert tp[0, k] == pytest.approx(_closed_loop_peak(m, k, np.array([1.0, 0, 0, 0])), rel=1e-9)
+        assert tv[0, k] == pytest.approx(_closed_loop_peak(m, k, np.array([0, 1.0, 0, 0])), rel=1e-9)
+    k_corr = ap.k_match - int(round(ctrl.config.lateral.correction_deadline_s / DT))
+    assert tp[0, k_corr - 50] > 5 * tp[0, 0]   # 0.2 s before the deadline: several times the start's
+    assert np.all(tp[0, ap.k_match:] < 1e-6)   # no position weight after the match: nothing to correct
+    assert law.tilt_per_pos[0] == 0.0 and law.tilt_per_pos[-1] == 0.0
+
+
+def test_correction_scale_keeps_the_commanded_tilt_within_the_budget() -> None:
+    from companion.controller.lateral import correction_scale
+    assert correction_scale(2.0, 1.0, 0.01, 0.01, 0.07) == 1.0
+    s = correction_scale(2.0, 1.0, -0.3, 0.2, 0.07)
+    assert s == pytest.approx(0.07 / 0.8)
+    assert s * (2.0 * 0.3 + 1.0 * 0.2) == pytest.approx(0.07)
+
+
+def test_lateral_config_tilt_budget_validates() -> None:
+    assert LateralConfig().max_correction_tilt_rad == pytest.approx(0.07)
+    assert LateralConfig(max_correction_tilt_rad=math.inf).max_correction_tilt_rad == math.inf
+    for bad in (0.0, -0.1, math.nan, "x", True):
+        with pytest.raises(ConfigError, match="max_correction_tilt_rad"):
+            LateralConfig(max_correction_tilt_rad=bad)
+
+
+def _land_with_position_jump(budget: float, jump_m: float, t_jump_s: float):
+    """The closed loop of :func:`_land` on 10 deg, the estimated position jumping ``jump_m`` to the
+    right at ``t0 + t_jump_s`` (PX4's EKF re-converging on its GNSS position): the largest roll
+    deviation from the reference over the landing and the touchdown."""
+    slope = Slope(math.radians(10.0))
+    plant = SlopePlant(slope_roll_deg=10.0, hover_true=0.55)
+    ctrl = Controller(lateral_config(max_correction_tilt_rad=budget), slope, GEAR)
+    for k in range(500):
+        sp, _ = ctrl.step(plant.estimate(), k * DT)
+        plant.advance(sp)
+    plan = ctrl.plan(plant.estimate(), 500 * DT)
+    worst, k = 0.0, 500
+    while plant.touchdown is None and k < 1700:
+        e = plant.estimate()
+        if k * DT >= plan.t0_s + t_jump_s:
+            n_, e_, d_ = e.pos_ned_m
+            e = dataclasses.replace(e, pos_ned_m=(n_, e_ + jump_m, d_))
+        sp, d = ctrl.step(e, k * DT)
+        worst = max(worst, abs(d.y[1] - d.y_ref[1]))
+        plant.advance(sp)
+        k += 1
+    return worst, plant.touchdown
+
+
+def test_tilt_budget_bounds_the_chase_of_a_late_position_error() -> None:
+    """A 0.3 m jump of the position estimate 1.2 s before tf: unbounded, the terminal weights chase
+    it with 10.6 deg of roll off the reference (0.185 rad); within the 4 deg budget the roll stays
+    at it (the governor accepts the rest of the deviation: the landing point gives way), and the
+    touchdown is better aligned (5 vs 19 mrad) and as soft."""
+    free, td_free = _land_with_position_jump(math.inf, 0.3, 2.8)
+    bounded, td = _land_with_position_jump(0.07, 0.3, 2.8)
+    assert free > 0.15
+    assert bounded < 0.07 + 0.01                         # the budget + the plan's own tracking error
+    assert td is not None and td_free is not None
+    assert td["attitude_error_rad"] < 0.01 and td["normal_speed_mps"] < 0.3
+    assert td["attitude_error_rad"] < td_free["attitude_error_rad"]
+    # without a late jump the budget never binds: the same landing bit for bit
+    assert _land_with_position_jump(0.07, 0.0, 3.2) == _land_with_position_jump(math.inf, 0.0, 3.2)
