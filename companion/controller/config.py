@@ -359,16 +359,21 @@ class LateralConfig:
         Tilt budget of the landing-point and velocity correction, rad (> 0; ``inf``: unbounded): the
         law acts on the part of the deviation from the plan that it corrects with at most this
         much attitude away from the planned one (:func:`~.lateral.correction_tilt`, from the
-        law's own closed loop); the rest is left, and the landing point and along-slope speed give
-        way instead of the attitude. The terminal weights make a deviation found late cost a large
+        law's own closed loop); the rest is accepted as an offset that coasts as the vehicle would
+        without attitude change (a reference governor, :meth:`~.channels.LateralAxis.bounded_correction`),
+        and the landing point and along-slope speed give way instead of the attitude. The terminal weights make a deviation found late cost a large
         tilt: on PX4 SIH, whose EKF velocity is 0.3-0.5 m/s off the truth and off its own position
-        for seconds, 0.3 m found 1 s before tf took 14-20 deg and the tracking failsafe
-        (``failsafe.max_attitude_error_deg``, 15 deg) aborted 2 of 6 landings. Default 0.07 rad
-        (4 deg): that failsafe limit less what else moves the attitude off its reference on such
-        a vehicle (the EKF's own attitude error, 2-4 deg on SIH; the lateral RC's feed-forward as
-        the velocity error changes, 3-5 deg; the rate loop's overshoot beyond the model) with
-        margin. Lockstep SITL (exact estimate) spends at most ~1 deg of it (0.44 deg at 10 deg, 0.95 deg
-        at 20 deg and 2 m/s wind): the budget never binds there. To measure it on a vehicle: fly
+        for seconds, the law asked 25-35 deg for the 0.2-0.3 m it found in the last second, flew
+        14-20 deg and the tracking failsafe (``failsafe.max_attitude_error_deg``, 15 deg) aborted
+        3 of 6 default-config landings (0 of 6 with the budget, same machine load, interleaved).
+        Default 0.07 rad (4 deg): that failsafe limit less what else moves the attitude off its
+        reference on such a vehicle (the EKF's own attitude error, 2-4 deg on SIH; the lateral
+        RC's feed-forward as the velocity error changes; the rate loop beyond its model) with
+        margin: on SIH the attitude then stayed within 4.6-6.8 deg of its reference. The lockstep
+        SITL (exact estimate) asks at most 1.5 deg on 10 deg (seeds 0-9, mismatch none and paper:
+        the budget never binds, results bit for bit), 1.4-6.5 deg on 20 deg in 2 m/s wind with
+        0.5 m/s gusts (it binds in half the seeds: 10/10 instead of 9/10 landed ok, landing point
+        33 vs 30 mm, paper mismatch). To measure it on a vehicle: fly
         ``companion fly`` and read the ``/control/diag`` attitude errors against their reference.
     match_window_s : float
         The attitude equals the slope attitude (rate command 0) over ``[tf - match_window, tf]``, s
