@@ -10,11 +10,25 @@
 
 Exactly one of the three per test. ``slow`` stays as the modules set it: the fast lane
 ``pytest -m "not slow"`` skips the long closed-loop and real-time tests.
+
+Real-time flights (the ``flight`` marker and fixture, :class:`FlightPool`): a test names the
+scenario that flies (``@pytest.mark.flight.with_args(scenario, **kw)``) and asserts on the record
+the ``flight`` fixture hands it. A flight is bound by the wall clock, not the CPU, so consecutive
+flight tests fly ``SLOPE_TEST_CONCURRENT_FLIGHTS`` (default 2) at a time while the machine has CPU to
+spare (``SLOPE_TEST_FLIGHT_LOAD_LIMIT``), and tests naming the same scenario and arguments share one
+flight.
 """
 
 from __future__ import annotations
 
+import inspect
+import os
+import threading
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -50,3 +64,138 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         kind = kind_of(rel, item.get_closest_marker("realtime") is not None)
         if item.get_closest_marker(kind) is None:
             item.add_marker(getattr(pytest.mark, kind))
+
+
+# ------------------------------------------------------------------ concurrent real-time flights
+#: how many real-time flights (``flight`` marker) may run at the same time; 1 flies them one by one.
+#: A flight is bound by the wall clock, not the CPU (one takeover against PX4 or our SITL: ~0.35
+#: of a core over its ~28 s, all its processes together), so on 2 quiet cores two at once take
+#: about the time of one.
+CONCURRENT_FLIGHTS_ENV = "SLOPE_TEST_CONCURRENT_FLIGHTS"
+#: a further flight starts beside a running one only while the 1-min load average is below this
+#: (default: the number of CPUs): on a machine loaded by other jobs the flights go one by one, as
+#: a starved companion solves its landing plan late (tens of ms on a quiet core, 1-3.5 s at load 12
+#: on 2 cores, measured) and fails its own checks
+FLIGHT_LOAD_LIMIT_ENV = "SLOPE_TEST_FLIGHT_LOAD_LIMIT"
+
+
+def _env_number(name: str, default: float, integer: bool) -> float:
+    raw = os.environ.get(name, "").strip()
+    if not raw:
+        return default
+    try:
+        v = int(raw) if integer else float(raw)
+    except ValueError:
+        v = 0
+    if not v > 0:
+        raise pytest.UsageError(f"{name}={raw!r}: expected a {'whole ' if integer else ''}number > 0")
+    return v
+
+
+@dataclass(frozen=True)
+class _FlightKey:
+    """One flight: its scenario function and its keyword arguments (sorted items). Tests whose
+    marker and parameters give the same key share one flight."""
+    scenario: Callable[..., Any]
+    kwargs: tuple[tuple[str, Any], ...]
+
+
+def _flight_keys(item: pytest.Item) -> list[_FlightKey]:
+    """The flights of a test, in the order its ``@pytest.mark.flight.with_args(scenario, **kw)``
+    marks are written (``with_args``: a mark given one function alone would decorate it). A
+    scenario's arguments are ``kw`` plus those of the test's parameters (``callspec``) it takes by
+    name."""
+    params = getattr(item, "callspec", None)
+    keys = []
+    for m in reversed(list(item.iter_markers("flight"))):      # iter_markers: the last written first
+        scenario = m.args[0]
+        names = inspect.signature(scenario).parameters
+        kw = {k: v for k, v in (params.params if params is not None else {}).items() if k in names}
+        kw.update(m.kwargs)
+        keys.append(_FlightKey(scenario, tuple(sorted(kw.items()))))
+    return keys
+
+
+class FlightPool:
+    """Flies the scenarios of ``flight``-marked tests in threads, up to ``workers`` at a time (a
+    further one only while the load average is below ``load_limit``), and hands each test its flight's record (or re-raises what the flight raised).
+
+    When a test asks for its flight, that flight and every flight of the ``flight``-marked tests
+    that follow it directly in the session (same directory, no other test in between) are started:
+    only real-time flights overlap one another; nothing else runs beside them. A scenario takes
+    ``tmp`` (a fresh directory), its keyword arguments, and may name session fixtures (resolved in
+    the main thread when it is submitted)."""
+
+    def __init__(self, tmp_factory: pytest.TempPathFactory, workers: int, load_limit: float) -> None:
+        self._tmp = tmp_factory
+        self._ex = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="flight")
+        self._futures: dict[_FlightKey, Future] = {}
+        self._load_limit = load_limit
+        self._running = 0
+        self._cv = threading.Condition()
+
+    def _fly(self, scenario: Callable[..., Any], kw: dict[str, Any]) -> Any:
+        """Run one scenario; beside a running flight only while the machine has CPU to spare."""
+        with self._cv:
+            while self._running > 0 and os.getloadavg()[0] >= self._load_limit:
+                self._cv.wait(timeout=1.0)
+            self._running += 1
+        try:
+            return scenario(**kw)
+        finally:
+            with self._cv:
+                self._running -= 1
+                self._cv.notify_all()
+
+    def _submit(self, key: _FlightKey, request: pytest.FixtureRequest) -> None:
+        names = inspect.signature(key.scenario).parameters
+        kw = dict(key.kwargs)
+        try:
+            for n in names:
+                if n not in kw and n != "tmp":
+                    kw[n] = request.getfixturevalue(n)
+            tmp = self._tmp.mktemp(key.scenario.__name__.strip("_"))
+        except BaseException as exc:     # e.g. pytest.skip from a fixture: that flight's tests skip
+            fut: Future = Future()
+            fut.set_exception(exc)
+            self._futures[key] = fut
+            return
+        self._futures[key] = self._ex.submit(self._fly, key.scenario, dict(kw, tmp=tmp))
+
+    def record(self, request: pytest.FixtureRequest) -> Any:
+        item = request.node
+        keys = _flight_keys(item)
+        if not keys:
+            raise pytest.UsageError(f"{item.nodeid} asks for its flight but has no flight marker")
+        if any(k not in self._futures for k in keys):
+            items = item.session.items
+            for it in items[items.index(item):]:
+                ks = _flight_keys(it)
+                if not ks or it.path.parent != item.path.parent:
+                    break
+                for k in ks:
+                    if k not in self._futures:
+                        self._submit(k, request)
+        records = tuple(self._futures[k].result() for k in keys)
+        return records[0] if len(records) == 1 else records
+
+    def close(self) -> None:
+        self._ex.shutdown(wait=True, cancel_futures=True)
+
+
+@pytest.fixture(scope="session")
+def _flight_pool(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FlightPool]:
+    pool = FlightPool(tmp_path_factory, int(_env_number(CONCURRENT_FLIGHTS_ENV, 2, integer=True)),
+                      _env_number(FLIGHT_LOAD_LIMIT_ENV, float(os.cpu_count() or 1), integer=False))
+    try:
+        yield pool
+    finally:
+        pool.close()
+
+
+@pytest.fixture
+def flight(request: pytest.FixtureRequest, _flight_pool: FlightPool) -> Any:
+    """The record of this test's flight (``@pytest.mark.flight.with_args(scenario, **kw)``), flown
+    concurrently with the flights of the tests that follow (:class:`FlightPool`); a test with
+    several flight marks gets their records as a tuple, in the order the marks are written."""
+    return _flight_pool.record(request)

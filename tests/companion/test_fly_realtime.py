@@ -28,16 +28,15 @@ def _free_udp_ports(n: int) -> list[int]:
     return ports
 
 
-@pytest.mark.realtime
-@pytest.mark.slow
-@pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
-def test_fly_takeover_lands_in_real_time_over_udp(tmp_path, backend):
+def _fly_takeover(tmp: pathlib.Path, backend: str) -> tuple[subprocess.CompletedProcess, dict | None, pathlib.Path]:
+    """One takeover landing onto 10 degrees: ``companion fly``'s CompletedProcess, the SITL's
+    ``--result`` (None when it wrote none) and the MCAP log."""
     # Both processes run in real time on a shared 2-core machine: under load (load average > 3
     # seen here) the SITL process itself was starved for ~100 ms, which the default 0.1 s
     # staleness failsafe rightly catches; widened here because the gap is the test bench's.
     extra = ["--set", "failsafe.stale_telemetry_s=0.3"]
-    result = tmp_path / "result.json"
-    log = tmp_path / "flight.mcap"
+    result = tmp / "result.json"
+    log = tmp / "flight.mcap"
     sitl_port, companion_port = _free_udp_ports(2)    # PX4's offboard link, on free ports
     sitl = subprocess.Popen([sys.executable, "-m", "sitl", "--start", "hover", "--height", "1",
                              "--slope-roll-deg", "10", "--offboard-local-port", str(sitl_port),
@@ -50,12 +49,21 @@ def test_fly_takeover_lands_in_real_time_over_udp(tmp_path, backend):
                               "--connect", f"udpin://0.0.0.0:{companion_port}", "--backend", backend,
                               "--slope-roll-deg", "10", "--log", str(log), *extra],
                              capture_output=True, text=True, timeout=60)
-        assert fly.returncode == 0, fly.stderr[-2000:]
-        assert "landed and disarmed" in fly.stdout
     finally:
         sitl.terminate()
         sitl.wait(timeout=10)
-    truth = json.loads(result.read_text())
+    return fly, (json.loads(result.read_text()) if result.exists() else None), log
+
+
+@pytest.mark.realtime
+@pytest.mark.slow
+@pytest.mark.flight.with_args(_fly_takeover)     # flown beside the other real-time landings here
+@pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
+def test_fly_takeover_lands_in_real_time_over_udp(flight, backend):
+    fly, truth, log = flight
+    assert fly.returncode == 0, fly.stderr[-2000:]
+    assert "landed and disarmed" in fly.stdout
+    assert truth is not None, "the SITL wrote no --result"
     assert truth["touchdown_time_s"] is not None
     assert not truth["tipped"] and truth["on_patch"]
     assert truth["attitude_error_rad"] < 0.02

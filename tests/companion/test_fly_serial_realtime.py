@@ -63,26 +63,17 @@ def _land(tmp, backend: str, baud: int | None) -> dict:
             "serial": truth.get("serial"), "sitl_out": out}
 
 
-@pytest.fixture(scope="module")
-def udp_landings(tmp_path_factory):
-    """The same landing over UDP, one per backend (flown on first use): the reference each serial
-    landing is compared with (same backend, so the comparison is the link's, not the backend's)."""
-    cache: dict[str, dict] = {}
-
-    def get(backend: str) -> dict:
-        if backend not in cache:
-            cache[backend] = _land(tmp_path_factory.mktemp(f"udp-{backend}"), backend, None)
-        return cache[backend]
-    return get
-
-
 @pytest.mark.realtime
 @pytest.mark.slow
+@pytest.mark.flight.with_args(_land, baud=None)       # the same landing over UDP, same backend
+@pytest.mark.flight.with_args(_land)                  # this test's serial landing
 @pytest.mark.parametrize("baud,backend", [(921600, "pymavlink"), (460800, "pymavlink"),
                                           (921600, "mavsdk"), (460800, "mavsdk")])
-def test_takeover_lands_over_serial_like_over_udp(tmp_path, udp_landings, baud, backend):
-    udp_landing = udp_landings(backend)
-    ser = _land(tmp_path, backend, baud)
+def test_takeover_lands_over_serial_like_over_udp(flight, baud, backend):
+    """Compared with the same landing over UDP with the same backend (so the comparison is the
+    link's, not the backend's): one UDP landing per backend serves both bauds (``flight`` marks:
+    the landings fly two at a time, tests/conftest.py)."""
+    udp_landing, ser = flight
     t_ser, t_udp = ser["truth"], udp_landing["truth"]
     for t in (t_ser, t_udp):
         assert t["touchdown_time_s"] is not None and not t["tipped"] and t["on_patch"]

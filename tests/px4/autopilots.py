@@ -22,7 +22,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 import px4sitl
+
+#: parameters every instance starts with (PX4_PARAM_*): the offboard-loss action the companion's
+#: preflight requires (Land, 0.5 s) and a take-off height inside the companion's start envelope
+BASE_PARAMS: dict[str, float] = {"COM_OBL_RC_ACT": 4, "COM_OF_LOSS_T": 0.5, "MIS_TAKEOFF_ALT": 1.5}
+
+
+@dataclass(frozen=True)
+class Px4Build:
+    """The PX4 SITL build the suite runs (``dir`` holds the launcher, ``root`` is a runnable
+    PX4_ROOT: :func:`px4sitl.runnable_root`), or None for both and ``why`` none was found."""
+    dir: Path | None
+    root: Path | None
+    why: str = ""
 
 #: vehicle_status.nav_state (PX4 msg/VehicleStatus.msg) -> our SITL's Mode name
 NAV_STATE_NAMES = {0: "MANUAL", 1: "ALTCTL", 2: "POSCTL", 3: "AUTO_MISSION", 4: "AUTO_LOITER",
@@ -93,14 +108,17 @@ class SitlAutopilot:
             self._gcs.conn.close()
             self._gcs = None
         p = self.proc
-        if p is None or p.poll() is not None:
-            return
-        p.send_signal(signal.SIGINT)
         try:
-            p.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(timeout=5)
+            if p is None or p.poll() is not None:
+                return
+            p.send_signal(signal.SIGINT)
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=5)
+        finally:
+            px4sitl.release_instance(self.instance)
 
     def result(self) -> dict:
         return json.loads(self.result_path.read_text())
@@ -160,3 +178,43 @@ def after(states: list[tuple[float, str, bool]], mode: str) -> list[str]:
     return out
 
 
+def start_px4(build: Px4Build, base: Path, params: dict[str, float]) -> px4sitl.Px4:
+    """A fresh PX4 instance with ``params`` whose HEARTBEAT was seen (skipped without a build)."""
+    if build.dir is None or build.root is None:
+        pytest.skip(build.why)
+    px4 = px4sitl.Px4(build.dir, build.root, px4sitl.free_instance(), base, params=dict(params))
+    px4.start()
+    try:
+        px4.gcs().wait_ready(30.0)
+    except TimeoutError:
+        px4.stop()
+        raise AssertionError("PX4 did not come up:\n" + px4.output()[-3000:]) from None
+    return px4
+
+
+def start_sitl(base: Path, params: dict[str, float]) -> SitlAutopilot:
+    """Our SITL on a free instance with ``params``, HEARTBEAT seen."""
+    ap = SitlAutopilot(px4sitl.free_instance(), base, params=dict(params))
+    ap.start()
+    try:
+        ap.gcs().wait_ready(30.0)
+    except TimeoutError:
+        ap.stop()
+        raise AssertionError("our SITL did not come up:\n" + ap.output()[-3000:]) from None
+    return ap
+
+
+def start(kind: str, base: Path, build: Px4Build) -> Any:
+    """Real PX4 (``kind`` "px4"; skipped with the reason when there is no build) or our SITL
+    ("sitl"), on a free instance, with :data:`BASE_PARAMS`: ``.kind`` says which,
+    ``.vehicle_config`` is the companion's vehicle file for it, ``.companion_args`` its ``fly``
+    options."""
+    if kind == "px4":
+        ap = start_px4(build, base, BASE_PARAMS)
+        ap.kind = "px4"
+        ap.vehicle_config = px4sitl.SIH_VEHICLE
+        ap.companion_args = ()
+        return ap
+    if kind != "sitl":
+        raise ValueError(f"autopilot kind {kind!r}: expected 'px4' or 'sitl'")
+    return start_sitl(base, BASE_PARAMS)

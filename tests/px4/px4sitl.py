@@ -15,6 +15,7 @@ import shutil
 import signal
 import socket
 import subprocess
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -97,16 +98,33 @@ def _udp_free(port: int) -> bool:
         s.close()
 
 
+#: instances handed out and not yet released in this process (flights run concurrently in threads:
+#: an instance's ports are free until its autopilot binds them, so the port check alone would give
+#: two flights the same number)
+_claimed: set[int] = set()
+_claim_lock = threading.Lock()
+
+
 def free_instance() -> int:
-    """The lowest PX4 instance 0..9 whose API, GCS and client ports are all free; only those in
+    """The lowest PX4 instance 0..9 whose API, GCS and client ports are all free and that no other
+    flight of this process holds (:func:`release_instance` gives it back); only those in
     ``PX4_SITL_INSTANCES`` (e.g. ``3,4``) when it is set, so parallel runs on one machine do not
     race for the same ports."""
     env = os.environ.get("PX4_SITL_INSTANCES", "").strip()
     allowed = [int(x) for x in env.split(",") if x.strip()] if env else range(10)
-    for n in allowed:
-        if all(_udp_free(p) for p in (14540 + n, 14580 + n, 18570 + n, 13030 + n, 14280 + n, 19450 + n)):
-            return n
+    with _claim_lock:
+        for n in allowed:
+            if n not in _claimed and all(_udp_free(p) for p in (14540 + n, 14580 + n, 18570 + n,
+                                                                 13030 + n, 14280 + n, 19450 + n)):
+                _claimed.add(n)
+                return n
     raise RuntimeError(f"no free PX4 SITL instance (port sets {list(allowed)} in use)")
+
+
+def release_instance(n: int) -> None:
+    """Instance ``n`` (from :func:`free_instance`) is stopped: another flight may take it."""
+    with _claim_lock:
+        _claimed.discard(n)
 
 
 @dataclass
@@ -157,14 +175,17 @@ class Px4:
             self._gcs.conn.close()
             self._gcs = None
         p = self.proc
-        if p is None or p.poll() is not None:
-            return
-        p.send_signal(signal.SIGTERM)
         try:
-            p.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait(timeout=5)
+            if p is None or p.poll() is not None:
+                return
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(timeout=5)
+        finally:
+            release_instance(self.instance)
 
     def ulogs(self) -> list[Path]:
         return sorted(Path(f) for f in glob.glob(str(self.workdir_base / f"px4_sih_i{self.instance}_*"

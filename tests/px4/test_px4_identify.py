@@ -8,39 +8,26 @@ the collective fit (r2 ~0.2), so the values are checked in the report, which is 
 from __future__ import annotations
 
 import json
-import subprocess
 
 import pytest
 
+import flights
 import px4sitl
-from px4sitl import NAV_STATE_AUTO_LOITER, NAV_STATE_OFFBOARD, SIH_VEHICLE, Px4
+from px4sitl import NAV_STATE_AUTO_LOITER, NAV_STATE_OFFBOARD
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 
-def test_identify_takeover_on_px4_sih_measures_the_airframe(px4: Px4, tmp_path):
-    gcs = px4.gcs()
-    try:
-        gcs.take_off_to_hover(1.5)
-    finally:
-        gcs.close()
-    rep = tmp_path / "report"
-    cmd = px4sitl.companion_cmd("identify", "--takeover", "--connect", px4.url, "--config", str(SIH_VEHICLE),
-                                "--out", str(tmp_path / "vehicle.toml"), "--report", str(rep),
-                                # SIH's EKF position wanders 0.2-0.3 m/s rms: wider drift bounds
-                                "--set", "identify.max_position_error_m=2.0", "--set", "identify.max_height_error_m=0.5",
-                                *px4sitl.LOADED_MACHINE)
-    r = subprocess.run(cmd, env=px4sitl.companion_env(), capture_output=True, text=True, timeout=120,
-                       cwd=str(px4sitl.REPO))
-    px4.stop()
-    assert r.returncode in (0, 1), r.stderr[-3000:]
-    s = json.loads((rep / "summary.json").read_text())
+@pytest.mark.flight.with_args(flights.identify_takeover)
+def test_identify_takeover_on_px4_sih_measures_the_airframe(flight):
+    assert flight.rc in (0, 1), flight.err[-3000:]
+    s = json.loads((flight.notes["report"] / "summary.json").read_text())
     assert not any("stopped" in x for x in s["refused"]), s["refused"]
     assert s["values"]["controller.vehicle.hover_thrust_norm"] == pytest.approx(0.490, rel=0.02)
     assert s["measured"]["thrust_gain_m_s2"]["value"] == pytest.approx(20.0, rel=0.03)
     assert s["values"]["controller.latency_s"] < 0.005            # loopback, no link latency
     assert 0.02 < s["values"]["controller.lateral.rate_tau_s"][0] < 0.1
-    ulog = px4sitl.load_ulog(px4.ulogs()[-1])
+    ulog = px4sitl.load_ulog(flight.ap.ulogs()[-1])
     nav = [n for _, n, _ in px4sitl.nav_states(ulog)]
     assert NAV_STATE_OFFBOARD in nav
     assert nav[nav.index(NAV_STATE_OFFBOARD):][-1] == NAV_STATE_AUTO_LOITER    # handed back to Hold

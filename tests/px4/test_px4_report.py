@@ -1,6 +1,7 @@
 """``companion report LOG.mcap --ulog PX4.ulg`` on the pair of logs a real PX4 SITL flight writes.
 
-A takeover flight as in test_px4_sitl.py, then the report of its MCAP with PX4's ULog: the two clocks
+The takeover flight with pymavlink against PX4 of test_px4_sitl.py (the same flight: :mod:`flights`
+flies it once for both tests), then the report of its MCAP with PX4's ULog: the two clocks
 aligned (the ULog's attitude equals the MCAP's ATTITUDE at the same boot time; PX4's thrust
 setpoint follows ours by less than 50 ms and never before it), PX4's figures written, and the ground-truth
 touchdown in ``px4.json`` the same as the suite's own reading of the ULog, before PX4's land
@@ -14,22 +15,17 @@ import subprocess
 
 import pytest
 
+import flights
 import px4sitl
-from px4sitl import NAV_STATE_OFFBOARD, Companion
+from px4sitl import NAV_STATE_OFFBOARD
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 
-def test_report_with_px4_ulog_of_a_takeover_flight(px4, tmp_path):
-    gcs = px4.gcs()
-    try:
-        gcs.take_off_to_hover(1.5)
-    finally:
-        gcs.close()
-    log = tmp_path / "fly.mcap"
-    rc, out, err = Companion(px4, "--takeover", log=log).finish(90.0)
-    px4.stop()
-    assert rc == 0, err[-3000:]
+@pytest.mark.flight.with_args(flights.takeover, autopilot="px4", backend="pymavlink")
+def test_report_with_px4_ulog_of_a_takeover_flight(flight, tmp_path):
+    assert flight.rc == 0, flight.err[-3000:]
+    log, px4 = flight.log, flight.ap
     ulg = px4.ulogs()[-1]
     rep = tmp_path / "report"
     res = subprocess.run(px4sitl.companion_cmd("report", str(log), "--out", str(rep), "--ulog", str(ulg),
