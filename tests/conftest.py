@@ -15,8 +15,9 @@ Real-time flights (the ``flight`` marker and fixture, :class:`FlightPool`): a te
 scenario that flies (``@pytest.mark.flight.with_args(scenario, **kw)``) and asserts on the record
 the ``flight`` fixture hands it. A flight is bound by the wall clock, not the CPU, so consecutive
 flight tests fly ``SLOPE_TEST_CONCURRENT_FLIGHTS`` (default 2) at a time while the machine has CPU to
-spare (``SLOPE_TEST_FLIGHT_LOAD_LIMIT``), and tests naming the same scenario and arguments share one
-flight.
+spare (``SLOPE_TEST_FLIGHT_LOAD_LIMIT``), one companion at a time (``companion_slot``,
+``SLOPE_TEST_CONCURRENT_COMPANIONS``): the next flight's autopilot boots and takes off while the
+current companion lands. Tests naming the same scenario and arguments share one flight.
 """
 
 from __future__ import annotations
@@ -67,15 +68,20 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 
 # ------------------------------------------------------------------ concurrent real-time flights
-#: how many real-time flights (``flight`` marker) may run at the same time; 1 flies them one by one.
-#: A flight is bound by the wall clock, not the CPU (one takeover against PX4 or our SITL: ~0.35
-#: of a core over its ~28 s, all its processes together), so on 2 quiet cores two at once take
-#: about the time of one.
+#: how many real-time flights (``flight`` marker) may be under way at the same time; 1 flies them
+#: one by one. A flight is bound by the wall clock, not the CPU (one takeover against PX4 or our
+#: SITL: ~0.35 of a core over its ~28 s, all its processes together, ``time pytest``).
 CONCURRENT_FLIGHTS_ENV = "SLOPE_TEST_CONCURRENT_FLIGHTS"
+#: how many of them may run the companion (``companion fly`` / ``identify`` / ``params``: the
+#: ``companion_slot`` fixture) at the same time. Default 1: the next flight boots its autopilot and
+#: takes off while the current companion lands, and no two landings share the CPU (at load 10-13
+#: on 2 cores, two landings at once failed 11 of 23 tests of tests/px4 with late plans and stale
+#: telemetry; one by one 1 of 23)
+CONCURRENT_COMPANIONS_ENV = "SLOPE_TEST_CONCURRENT_COMPANIONS"
 #: a further flight starts beside a running one only while the 1-min load average is below this
-#: (default: the number of CPUs): on a machine loaded by other jobs the flights go one by one, as
-#: a starved companion solves its landing plan late (tens of ms on a quiet core, 1-3.5 s at load 12
-#: on 2 cores, measured) and fails its own checks
+#: (default: 1.5 x the number of CPUs): on a machine loaded by other jobs the flights go one by one,
+#: as a starved companion solves its landing plan late (tens of ms on a quiet core, 1-3.5 s at load
+#: 12 on 2 cores, measured) and fails its checks
 FLIGHT_LOAD_LIMIT_ENV = "SLOPE_TEST_FLIGHT_LOAD_LIMIT"
 
 
@@ -118,7 +124,9 @@ def _flight_keys(item: pytest.Item) -> list[_FlightKey]:
 
 class FlightPool:
     """Flies the scenarios of ``flight``-marked tests in threads, up to ``workers`` at a time (a
-    further one only while the load average is below ``load_limit``), and hands each test its flight's record (or re-raises what the flight raised).
+    further one only while the load average is below ``load_limit``; at most ``companions`` of them
+    inside :attr:`companion_slot`), and hands each test its flight's record (or re-raises what the
+    flight raised).
 
     When a test asks for its flight, that flight and every flight of the ``flight``-marked tests
     that follow it directly in the session (same directory, no other test in between) are started:
@@ -126,13 +134,16 @@ class FlightPool:
     ``tmp`` (a fresh directory), its keyword arguments, and may name session fixtures (resolved in
     the main thread when it is submitted)."""
 
-    def __init__(self, tmp_factory: pytest.TempPathFactory, workers: int, load_limit: float) -> None:
+    def __init__(self, tmp_factory: pytest.TempPathFactory, workers: int, companions: int,
+                 load_limit: float) -> None:
         self._tmp = tmp_factory
         self._ex = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="flight")
         self._futures: dict[_FlightKey, Future] = {}
         self._load_limit = load_limit
         self._running = 0
         self._cv = threading.Condition()
+        #: held by a scenario while its companion runs (``companion_slot`` fixture)
+        self.companion_slot = threading.BoundedSemaphore(companions)
 
     def _fly(self, scenario: Callable[..., Any], kw: dict[str, Any]) -> Any:
         """Run one scenario; beside a running flight only while the machine has CPU to spare."""
@@ -186,11 +197,20 @@ class FlightPool:
 @pytest.fixture(scope="session")
 def _flight_pool(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FlightPool]:
     pool = FlightPool(tmp_path_factory, int(_env_number(CONCURRENT_FLIGHTS_ENV, 2, integer=True)),
-                      _env_number(FLIGHT_LOAD_LIMIT_ENV, float(os.cpu_count() or 1), integer=False))
+                      int(_env_number(CONCURRENT_COMPANIONS_ENV, 1, integer=True)),
+                      _env_number(FLIGHT_LOAD_LIMIT_ENV, 1.5 * (os.cpu_count() or 1), integer=False))
     try:
         yield pool
     finally:
         pool.close()
+
+
+@pytest.fixture(scope="session")
+def companion_slot(_flight_pool: FlightPool) -> threading.BoundedSemaphore:
+    """For a scenario (by name): ``with companion_slot:`` around the part where the companion runs,
+    so that at most ``SLOPE_TEST_CONCURRENT_COMPANIONS`` (default 1) companions run at once while
+    other flights boot their autopilots and take off."""
+    return _flight_pool.companion_slot
 
 
 @pytest.fixture

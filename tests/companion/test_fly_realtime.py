@@ -28,9 +28,16 @@ def _free_udp_ports(n: int) -> list[int]:
     return ports
 
 
-def _fly_takeover(tmp: pathlib.Path, backend: str) -> tuple[subprocess.CompletedProcess, dict | None, pathlib.Path]:
+def _fly_takeover(tmp: pathlib.Path, backend: str,
+                  companion_slot) -> tuple[subprocess.CompletedProcess, dict | None, pathlib.Path]:
     """One takeover landing onto 10 degrees: ``companion fly``'s CompletedProcess, the SITL's
-    ``--result`` (None when it wrote none) and the MCAP log."""
+    ``--result`` (None when it wrote none) and the MCAP log. SITL and companion inside
+    ``companion_slot`` (tests/conftest.py: one companion at a time)."""
+    with companion_slot:
+        return _fly_takeover_now(tmp, backend)
+
+
+def _fly_takeover_now(tmp: pathlib.Path, backend: str) -> tuple[subprocess.CompletedProcess, dict | None, pathlib.Path]:
     # Both processes run in real time on a shared 2-core machine: under load (load average > 3
     # seen here) the SITL process itself was starved for ~100 ms, which the default 0.1 s
     # staleness failsafe rightly catches; widened here because the gap is the test bench's.
@@ -57,7 +64,7 @@ def _fly_takeover(tmp: pathlib.Path, backend: str) -> tuple[subprocess.Completed
 
 @pytest.mark.realtime
 @pytest.mark.slow
-@pytest.mark.flight.with_args(_fly_takeover)     # flown beside the other real-time landings here
+@pytest.mark.flight.with_args(_fly_takeover)
 @pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
 def test_fly_takeover_lands_in_real_time_over_udp(flight, backend):
     fly, truth, log = flight

@@ -24,7 +24,14 @@ LANDING_KEYS = ("attitude_error_rad", "roll_error_rad", "pitch_error_rad", "land
                 "normal_speed_mps", "slid_m")
 
 
-def _land(tmp, backend: str, baud: int | None) -> dict:
+def _land(tmp, backend: str, baud: int | None, companion_slot) -> dict:
+    """:func:`_land_now` inside ``companion_slot`` (tests/conftest.py: one companion at a time),
+    the SITL's start included: a SITL waiting for its companion would fill its serial line."""
+    with companion_slot:
+        return _land_now(tmp, backend, baud)
+
+
+def _land_now(tmp, backend: str, baud: int | None) -> dict:
     """One takeover landing; ``baud`` None: over UDP. Returns the SITL's result, loop figures and
     the companion's budget line."""
     result = tmp / "result.json"
@@ -71,8 +78,8 @@ def _land(tmp, backend: str, baud: int | None) -> dict:
                                           (921600, "mavsdk"), (460800, "mavsdk")])
 def test_takeover_lands_over_serial_like_over_udp(flight, baud, backend):
     """Compared with the same landing over UDP with the same backend (so the comparison is the
-    link's, not the backend's): one UDP landing per backend serves both bauds (``flight`` marks:
-    the landings fly two at a time, tests/conftest.py)."""
+    link's, not the backend's): one UDP landing per backend serves both bauds (``flight`` marks,
+    tests/conftest.py)."""
     udp_landing, ser = flight
     t_ser, t_udp = ser["truth"], udp_landing["truth"]
     for t in (t_ser, t_udp):
