@@ -141,16 +141,21 @@ class FlightPool:
         self._futures: dict[_FlightKey, Future] = {}
         self._load_limit = load_limit
         self._running = 0
+        self._submitted = 0          # flights start in the order they were submitted (tickets)
+        self._started = 0
         self._cv = threading.Condition()
         #: held by a scenario while its companion runs (``companion_slot`` fixture)
         self.companion_slot = threading.BoundedSemaphore(companions)
 
-    def _fly(self, scenario: Callable[..., Any], kw: dict[str, Any]) -> Any:
-        """Run one scenario; beside a running flight only while the machine has CPU to spare."""
+    def _fly(self, ticket: int, scenario: Callable[..., Any], kw: dict[str, Any]) -> Any:
+        """Run one scenario, after every flight submitted before it has started; beside a running
+        flight only while the machine has CPU to spare."""
         with self._cv:
-            while self._running > 0 and os.getloadavg()[0] >= self._load_limit:
+            while self._started != ticket or (self._running > 0 and os.getloadavg()[0] >= self._load_limit):
                 self._cv.wait(timeout=1.0)
+            self._started += 1
             self._running += 1
+            self._cv.notify_all()
         try:
             return scenario(**kw)
         finally:
@@ -171,7 +176,8 @@ class FlightPool:
             fut.set_exception(exc)
             self._futures[key] = fut
             return
-        self._futures[key] = self._ex.submit(self._fly, key.scenario, dict(kw, tmp=tmp))
+        self._futures[key] = self._ex.submit(self._fly, self._submitted, key.scenario, dict(kw, tmp=tmp))
+        self._submitted += 1
 
     def record(self, request: pytest.FixtureRequest) -> Any:
         item = request.node
