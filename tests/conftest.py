@@ -13,11 +13,11 @@ Exactly one of the three per test. ``slow`` stays as the modules set it: the fas
 
 Real-time flights (the ``flight`` marker and fixture, :class:`FlightPool`): a test names the
 scenario that flies (``@pytest.mark.flight.with_args(scenario, **kw)``) and asserts on the record
-the ``flight`` fixture hands it. A flight is bound by the wall clock, not the CPU, so consecutive
-flight tests fly ``SLOPE_TEST_CONCURRENT_FLIGHTS`` (default 2) at a time while the machine has CPU to
-spare (``SLOPE_TEST_FLIGHT_LOAD_LIMIT``), one companion at a time (``companion_slot``,
-``SLOPE_TEST_CONCURRENT_COMPANIONS``): the next flight's autopilot boots and takes off while the
-current companion lands. Tests naming the same scenario and arguments share one flight.
+the ``flight`` fixture hands it; tests naming the same scenario and arguments share one flight.
+Consecutive flight tests may fly ``SLOPE_TEST_CONCURRENT_FLIGHTS`` at a time (default 1) while the
+machine has CPU to spare (``SLOPE_TEST_FLIGHT_LOAD_LIMIT``), one companion at a time
+(``companion_slot``, ``SLOPE_TEST_CONCURRENT_COMPANIONS``): the next flight's autopilot boots and
+takes off while the current companion lands.
 """
 
 from __future__ import annotations
@@ -68,20 +68,22 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 
 # ------------------------------------------------------------------ concurrent real-time flights
-#: how many real-time flights (``flight`` marker) may be under way at the same time; 1 flies them
-#: one by one. A flight is bound by the wall clock, not the CPU (one takeover against PX4 or our
-#: SITL: ~0.35 of a core over its ~28 s, all its processes together, ``time pytest``).
+#: how many real-time flights (``flight`` marker) may be under way at the same time. Default 1:
+#: one by one, as before. A flight is bound by the wall clock, not the CPU (one takeover against
+#: PX4 or our SITL: ~0.35 of a core over its ~28 s, all its processes together, ``time pytest``),
+#: so 2 lets the next flight boot its autopilot and take off while the current companion lands
+#: (``companion_slot``). Measured on 2 cores loaded by other jobs, tests/px4 (23 tests): one by one
+#: 567-587 s with 1-2 failing (load 7-11); 2 flights, one companion at a time 396-458 s with 11-13
+#: failing (load 7-14: landing plans solved 1.5-1.9 s late, stale telemetry); 2 companions at once
+#: 305-373 s with 9-11 failing (load 10-16). Not measured on a quiet machine: validate there
+#: (``SLOPE_TEST_CONCURRENT_FLIGHTS=2``, 20 runs) before making it the default.
 CONCURRENT_FLIGHTS_ENV = "SLOPE_TEST_CONCURRENT_FLIGHTS"
 #: how many of them may run the companion (``companion fly`` / ``identify`` / ``params``: the
-#: ``companion_slot`` fixture) at the same time. Default 1: the next flight boots its autopilot and
-#: takes off while the current companion lands, and no two landings share the CPU (at load 10-13
-#: on 2 cores, two landings at once failed 11 of 23 tests of tests/px4 with late plans and stale
-#: telemetry; one by one 1 of 23)
+#: ``companion_slot`` fixture) at the same time (default 1)
 CONCURRENT_COMPANIONS_ENV = "SLOPE_TEST_CONCURRENT_COMPANIONS"
-#: a further flight starts beside a running one only while the 1-min load average is below this
-#: (default: 1.5 x the number of CPUs): on a machine loaded by other jobs the flights go one by one,
-#: as a starved companion solves its landing plan late (tens of ms on a quiet core, 1-3.5 s at load
-#: 12 on 2 cores, measured) and fails its checks
+#: with more than one flight allowed: a further flight starts beside a running one only while the
+#: 1-min load average is below this (default: the number of CPUs); on a loaded machine the flights
+#: go one by one (see the figures above)
 FLIGHT_LOAD_LIMIT_ENV = "SLOPE_TEST_FLIGHT_LOAD_LIMIT"
 
 
@@ -202,9 +204,9 @@ class FlightPool:
 
 @pytest.fixture(scope="session")
 def _flight_pool(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FlightPool]:
-    pool = FlightPool(tmp_path_factory, int(_env_number(CONCURRENT_FLIGHTS_ENV, 2, integer=True)),
+    pool = FlightPool(tmp_path_factory, int(_env_number(CONCURRENT_FLIGHTS_ENV, 1, integer=True)),
                       int(_env_number(CONCURRENT_COMPANIONS_ENV, 1, integer=True)),
-                      _env_number(FLIGHT_LOAD_LIMIT_ENV, 1.5 * (os.cpu_count() or 1), integer=False))
+                      _env_number(FLIGHT_LOAD_LIMIT_ENV, float(os.cpu_count() or 1), integer=False))
     try:
         yield pool
     finally:

@@ -1,14 +1,14 @@
 """The flights of the real-PX4 suite, as scenarios for the ``flight`` marker (``tests/conftest.py``).
 
 Each scenario starts its own autopilot (:func:`autopilots.start`: real PX4 SIH or our SITL on a
-free instance), flies what a user or a GCS would do (the companion inside ``companion_slot``: the
-next flight boots and takes off meanwhile, but no two companions share the CPU), stops the
-autopilot and returns a :class:`Flown` record; the tests assert on it (the autopilot's own record of the flight: PX4's
-ULog, our SITL's ``--result``). A scenario asserts nothing itself: it raises only when the flight
-could not go on (autopilot did not come up, no take-off, the companion never reached the landing,
-PX4 never disarmed), and that error is the test's failure. Scenarios run a few at a time in
-threads, so two tests with the same scenario and arguments share one flight (the takeover with
-pymavlink against PX4 serves the takeover test and the report test).
+free instance), flies what a user or a GCS would do (the companion inside ``companion_slot``: with
+``SLOPE_TEST_CONCURRENT_FLIGHTS=2`` the next flight boots and takes off meanwhile), stops the
+autopilot and returns a :class:`Flown` record; the tests assert on it (the autopilot's own record
+of the flight: PX4's ULog, our SITL's ``--result``). A scenario asserts nothing itself: it raises
+only when the flight could not go on (autopilot did not come up, no take-off, the companion never
+reached the landing, PX4 never disarmed), and that error is the test's error. Two tests with the
+same scenario and arguments share one flight (the takeover with pymavlink against PX4 serves the
+takeover test and the report test).
 """
 
 from __future__ import annotations

@@ -4,8 +4,8 @@ Each test's flight (:mod:`flights`; ``flight`` marker, ``tests/conftest.py``) st
 instance, runs ``companion fly`` / ``companion params`` as a user would, stops PX4; the test reads
 the ULog PX4 wrote for the armed period: ground truth (``vehicle_local_position_groundtruth``,
 ``vehicle_attitude_groundtruth``), ``vehicle_status`` and ``vehicle_land_detected``. Touchdown
-numbers are printed (``pytest -s``) for the README. The flights run a few at a time
-(``SLOPE_TEST_CONCURRENT_FLIGHTS``, default 2), each on its own instance.
+numbers are printed (``pytest -s``) for the README. Each flight has its own instance (one by one
+by default; ``SLOPE_TEST_CONCURRENT_FLIGHTS``, tests/px4/README.md).
 
 The scenarios that our SITL must fly the same way (full mission from the ground, takeover with
 both backends, a GCS mode switch mid-landing) take the ``autopilot`` parameter: each runs once
