@@ -52,6 +52,14 @@ def add_common_config(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
 
 
+def add_slope_source(p: argparse.ArgumentParser) -> None:
+    """``--slope given|auto`` (``slope.source``) for the commands that land."""
+    p.add_argument("--slope", choices=["given", "auto"],
+                   help="given: land on --slope-roll-deg/--slope-pitch-deg; auto: survey the surface with the "
+                        "rangefinder(s) first and land on the estimate (the given angles become the prior and "
+                        "its bound, survey.prior_bound_deg); overrides slope.source")
+
+
 def load_cfg(args: argparse.Namespace, extra: dict[str, Any] | None = None):
     """The configuration from :func:`add_common_config`'s options, then ``extra`` overrides."""
     from companion.config import load_config, parse_override
@@ -62,6 +70,8 @@ def load_cfg(args: argparse.Namespace, extra: dict[str, Any] | None = None):
         overrides["slope.pitch_deg"] = args.slope_pitch_deg
     if getattr(args, "no_lateral", False):
         overrides["controller.lateral_enabled"] = False
+    if getattr(args, "slope", None) is not None:
+        overrides["slope.source"] = args.slope
     overrides.update(extra or {})
     return load_config(args.config, overrides)
 
@@ -91,6 +101,7 @@ def _build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argumen
                      help="the paper's height+attitude-only controller (no horizontal position channels)")
     fly.add_argument("--skip-param-check", action="store_true",
                      help="do not check the PX4 parameters the controller relies on (not for real flights)")
+    add_slope_source(fly)
     fly.add_argument("--signing-key", metavar="FILE",
                      help="MAVLink 2 signing: FILE holds the 32-byte secret as 64 hex digits (mode 600); "
                           "sign everything sent, drop unsigned / wrongly signed / replayed input")

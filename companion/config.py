@@ -18,6 +18,7 @@ from typing import Any
 from companion.errors import ConfigError
 from companion.estimation.estimator import EstimatorConfig
 from companion.estimation.latency import LatencyConfig
+from companion.estimation.survey import SurveyConfig
 from companion.identify.config import IdentifyConfig
 from companion.touchdown import TouchdownConfig
 
@@ -83,13 +84,20 @@ class LoopConfig:
 
 @dataclass(frozen=True)
 class SlopeConfig:
-    roll_deg: float = 10.0                     # slope inclination as the vehicle's landing attitude
-    pitch_deg: float = 0.0
+    roll_deg: float = 10.0                     # deg, slope inclination as the vehicle's landing attitude (yaw 0)
+    pitch_deg: float = 0.0                     # deg; with source "auto" both are the prior (what the user
+                                               # knows: inclinometer, map) the survey's estimate must be
+                                               # within survey.prior_bound_deg of
+    source: str = "given"                      # "given": land on roll_deg / pitch_deg as they are; "auto": fly
+                                               # the [survey] pattern, fit the plane from the rangefinder(s) and
+                                               # land on the estimate (`companion fly|demo --slope auto`)
 
     def __post_init__(self) -> None:
         # deg: +-45 is the SITL world's limit; the campaign's stress envelope goes to 35 deg
         _check_range("slope", self, "roll_deg", -45.0, 45.0)
         _check_range("slope", self, "pitch_deg", -45.0, 45.0)
+        if self.source not in ("given", "auto"):
+            raise ConfigError(f"slope.source = {self.source!r}: expected 'given' or 'auto'")
 
 
 @dataclass(frozen=True)
@@ -192,6 +200,7 @@ class AppConfig:
     latency: LatencyConfig = field(default_factory=LatencyConfig)   # online setpoint -> rate delay estimate
     controller: Any = field(default_factory=_controller_default)
     identify: IdentifyConfig = field(default_factory=IdentifyConfig)   # `companion identify` only
+    survey: SurveyConfig = field(default_factory=SurveyConfig)   # slope survey (slope.source = "auto")
 
     def __post_init__(self) -> None:
         # one source of truth: the loop rate and the landing horizon are set in [loop] and

@@ -124,6 +124,10 @@ class FlightCore:
         self.latency_tracker = LatencyTracker(cfg.latency, cfg.loop.period_ns * 1e-9, tau)
         self.latency_estimate_s: float | None = None   # link latency the latest accepted fit stands for
         self.latency_used_s: float | None = None       # the one the landing flies with (set at "plan")
+        # slope survey (issue 18): pattern start (controller time) and the landing point it circles
+        self.survey_t0_s: float | None = None
+        self._survey_lp: tuple[float, float] | None = None
+        self._prepared_slope: tuple[tuple[float, float], Any] | None = None
 
     # ------------------------------------------------------------------ inputs
     def on_sample(self, sample: Sample, t_ns: int) -> None:
@@ -134,7 +138,9 @@ class FlightCore:
         """Mission commands: ``hold`` (start holding here), ``rewarm`` (OFFBOARD engaged: restart
         the filters from the current estimate), ``plan`` (snapshot for a landing at
         ``t0 = now + lead_s``), ``land`` (install that plan; without a ``plan`` before: plan with
-        t0 = now), ``abort``."""
+        t0 = now), ``abort``; the slope survey's ``survey`` (fly ``[survey]``'s pattern from now,
+        the plane offset frozen) and ``set_slope`` (``roll_rad``, ``pitch_rad``: estimator and
+        controller use this slope from now on; ends the survey)."""
         t_s = t_ns * 1e-9
         if name == "hold":
             est = self.estimator.estimate()
@@ -178,11 +184,75 @@ class FlightCore:
                         and self._hold_ref is not None and self._tracking_fault(est, self._hold_ref) is not None):
                     self.controller.hold(est, t_s=t_s)
             self.engaged = True
+        elif name == "survey":
+            self._start_survey(t_s)
+        elif name == "set_slope":
+            self._set_slope(float(args["roll_rad"]), float(args["pitch_rad"]))
         elif name == "abort":
             self.fault = self.fault or str(args.get("reason", "abort"))
             self.phase = Phase.ABORTED
         else:
             raise ValueError(f"unknown core command {name!r}")
+
+    # ------------------------------------------------------------- slope survey
+    def _start_survey(self, t_s: float) -> None:
+        """Start the survey pattern: the hold point moves along :func:`pattern_offset_ne` from the
+        landing point (lateral mode; otherwise the vehicle just holds), and the plane offset is
+        frozen so the height stays relative to the prior plane while the ground under it changes."""
+        e = self.estimator
+        if e.landing_point_ne is None:
+            raise RuntimeError("survey requested before hold")
+        self._survey_lp = (float(e.landing_point_ne[0]), float(e.landing_point_ne[1]))
+        self.survey_t0_s = t_s if self.cfg.controller.lateral_enabled else None
+        if e.plane_c is not None and e.pos is not None:
+            e.plane_c, e.plane_c_rate = e.plane_at(e.pos.t_boot_s), 0.0
+        e.freeze_plane = True
+
+    def _survey_move(self, t_s: float) -> None:
+        from companion.estimation.survey import pattern_offset_ne
+        assert self.survey_t0_s is not None and self._survey_lp is not None
+        t = t_s - self.survey_t0_s
+        dn, de = pattern_offset_ne(t, self.cfg.survey)
+        lp = self._survey_lp
+        self.estimator.landing_point_ne = (lp[0] + dn, lp[1] + de)
+        if t >= self.cfg.survey.duration_s:
+            self.estimator.landing_point_ne = lp
+            self.survey_t0_s = None
+
+    def prepare_slope(self, roll_rad: float, pitch_rad: float) -> Any:
+        """Build the controller for a slope (heavy: ~0.3 s; writes nothing the tick reads, so a
+        worker thread may run it); ``set_slope`` with the same angles installs it."""
+        ctrl = self._build_controller(roll_rad, pitch_rad)
+        self._prepared_slope = ((roll_rad, pitch_rad), ctrl)
+        return ctrl
+
+    def _build_controller(self, roll_rad: float, pitch_rad: float) -> Any:
+        from companion.controller.pipeline import Controller  # noqa: PLC0415 (heavy import)
+        from companion.controller.reference import GearGeometry, Slope
+        cfg = self.cfg
+        old = self.controller
+        return Controller(old.config, Slope(roll_rad, pitch_rad, 0.0),
+                          GearGeometry.symmetric(cfg.gear.radius_m, cfg.gear.height_m, layout=cfg.gear.layout))
+
+    def _set_slope(self, roll_rad: float, pitch_rad: float) -> None:
+        """Estimator and controller on a new slope (the survey's estimate); the controller is a new
+        one (its filters warm-start at the next tick and it holds there), with the latency in force."""
+        prep = self._prepared_slope
+        self._prepared_slope = None
+        ctrl = prep[1] if prep is not None and prep[0] == (roll_rad, pitch_rad) else \
+            self._build_controller(roll_rad, pitch_rad)
+        old = self.controller
+        if hasattr(ctrl, "set_latency") and old.latency_s != ctrl.latency_s:
+            ctrl.set_latency(old.latency_s)
+        ctrl.rc_enabled = old.rc_enabled
+        self.controller = ctrl
+        if self._survey_lp is not None:
+            self.estimator.landing_point_ne = self._survey_lp
+        self.survey_t0_s = None
+        self.estimator.freeze_plane = False
+        self.estimator.set_slope(roll_rad, pitch_rad, reseed=True)
+        self._hold_ref = None
+        self.latency_tracker.reset()
 
     def _apply_latency(self) -> None:
         """Freeze the online latency estimate for the landing about to be planned: the controller's
@@ -263,6 +333,8 @@ class FlightCore:
     def tick(self, t_ns: int) -> TickResult:
         self.ticks += 1
         t_s = t_ns * 1e-9
+        if self.survey_t0_s is not None:
+            self._survey_move(t_s)
         est = self.estimator.estimate()
         if self.phase in (Phase.IDLE, Phase.ABORTED) or est is None:
             return TickResult(None, self.phase, est, None, self.fault)

@@ -96,6 +96,7 @@ class MissionResult:
     rejected: dict[str, int] = field(default_factory=dict)
     latency_estimate_s: float | None = None    # online estimate of the link latency (last accepted fit)
     latency_used_s: float | None = None        # the latency the landing flew with (frozen at its plan)
+    slope_estimate: dict[str, Any] | None = None   # slope.source "auto": the survey's fit and verdict
 
     @property
     def ok(self) -> bool:
@@ -133,6 +134,8 @@ class Mission:
         self._planner: PlanWorker | None = None
         self._after_tick: list[asyncio.Future[None]] = []
         self._restore_runtime: Any = None
+        self._survey_col: Any = None          # a SurveyCollector while the slope survey flies
+        self.slope_estimate: dict[str, Any] | None = None
 
     # ---------------------------------------------------------------- plumbing
     def _set_state(self, state: str, **info: Any) -> None:
@@ -141,6 +144,8 @@ class Mission:
         self.rec.log("/mission/state", self.clock.now_ns(), {"state": state, **info})
 
     def _on_sample(self, sample: Any, t_ns: int) -> None:
+        if self._survey_col is not None:
+            self._survey_col.add(sample)
         if isinstance(sample, VehicleStatus) and sample.landed_state == self.core.estimator.landed_state:
             return       # the core reads only landed_state (touchdown evidence): changes only
         if self._recording:
@@ -245,7 +250,7 @@ class Mission:
         if self._loop_task is not None and self._loop_task.done():
             raise FailsafeError(self._loop_fault or "control loop stopped")
         st = self.link.status
-        if self.state in ("settle", "landing") and not self._in_offboard():
+        if self.state in ("settle", "survey", "survey_settle", "landing") and not self._in_offboard():
             raise FailsafeError(f"offboard lost: vehicle now in custom_mode 0x{st.custom_mode:08x}"
                                 if st else "offboard lost")
         if st is not None:
@@ -299,6 +304,7 @@ class Mission:
             result.rejected = dict(self.core.estimator.rejected)
             result.latency_estimate_s = self.core.latency_estimate_s
             result.latency_used_s = self.core.latency_used_s
+            result.slope_estimate = self.slope_estimate
         return result
 
     async def _connect(self) -> None:
@@ -351,6 +357,7 @@ class Mission:
         self._set_state("settle", seconds=cfg.mission.settle_s)
         lead = cfg.mission.plan_lead_s
         await self._watch(max(0.0, cfg.mission.settle_s - lead))
+        await self._survey()
         await self._plan_landing(lead)
         self._set_state("landing", t0_s=self.core.t0_s, tf_s=self.core.tf_s)
         if self.core.phase is Phase.ABORTED:
@@ -362,6 +369,73 @@ class Mission:
         self._set_state("touchdown", contact=self.core.td_state.reason)
         await self._wait_disarm()
         self._set_state("disarmed")
+
+    async def _survey(self) -> None:
+        """``slope.source = "auto"``: fly the survey pattern above the landing point, fit the plane
+        under it from every rangefinder, then land on the estimate (or refuse: FailsafeError).
+
+        The core moves its hold point along the pattern (``survey`` command) with the plane offset
+        frozen; the samples are collected here as they arrive; the fit (tens of ms) and the new
+        controller (~0.3 s) are computed off the tick in real time (inline in lockstep); ``set_slope``
+        installs both; then ``survey.settle_s`` of hover on the new controller before the plan.
+        The estimate and its verdict go to ``/slope/estimate`` and :attr:`slope_estimate`.
+        """
+        cfg = self.cfg
+        if cfg.slope.source != "auto":
+            return
+        import numpy as np   # noqa: PLC0415
+        from companion.estimation.estimator import slope_normal_ned
+        from companion.estimation.survey import SurveyCollector, survey_verdict
+        sc = cfg.survey
+        est = self.core.estimator
+        mounts = {int(r[0]): (float(r[1]), float(r[2]), float(r[3])) for r in sc.rangefinders}
+        primary = est.range_id if est.range_id is not None else max(0, cfg.estimator.rangefinder_id)
+        mounts[primary] = tuple(cfg.estimator.rangefinder_pos_frd_m)
+        col = SurveyCollector(mounts)
+        lateral = cfg.controller.lateral_enabled
+        seconds = sc.duration_s if lateral else 0.0
+        start_ns = self.clock.now_ns()
+        self._set_state("survey", seconds=seconds, radius_m=sc.radius_m if lateral else 0.0,
+                        rangefinders=sorted(mounts))
+        self._survey_col = col
+        try:
+            await self._command_after_tick("survey")
+            await self._watch(seconds + 0.1)
+        finally:
+            self._survey_col = None
+        rng_lim = (est.rng.min_m, est.rng.max_m) if est.rng is not None else (0.05, 8.0)
+        lp = est.landing_point_ne or (0.0, 0.0)
+        prior = slope_normal_ned(math.radians(cfg.slope.roll_deg), math.radians(cfg.slope.pitch_deg))
+        realtime = getattr(self.clock, "realtime", False)
+
+        def fit() -> Any:
+            rays = col.rays(sc.position_window_s)
+            return survey_verdict(rays, sc, lp, prior, np.random.default_rng(0), rng_lim)
+        res = await _in_thread(fit) if realtime else fit()
+        reason = res.reason
+        prepared = None
+        if res.ok:
+            try:
+                prepared = (await _in_thread(lambda: self.core.prepare_slope(res.roll_rad, res.pitch_rad))
+                            if realtime else self.core.prepare_slope(res.roll_rad, res.pitch_rad))
+            except (ValueError, ArithmeticError) as exc:     # ConfigError: beyond the controller's max slope
+                reason = f"the controller cannot land on it: {exc}"
+        info = {**res.to_dict(), "ok": res.ok and prepared is not None, "refused_reason": reason,
+                "survey_s": (self.clock.now_ns() - start_ns) * 1e-9, "unknown_ids": sorted(col.unknown_ids)}
+        self.slope_estimate = info
+        self.rec.log("/slope/estimate", self.clock.now_ns(), {k: (json.dumps(v) if isinstance(v, list) else v)
+                                                              for k, v in info.items()})
+        log.info("slope survey: %s", info)
+        if prepared is None:
+            raise FailsafeError(f"slope survey refused: {reason}")
+        await self._command_after_tick("set_slope", roll_rad=res.roll_rad, pitch_rad=res.pitch_rad)
+        if self._planner is not None:     # its controller was built for the prior slope
+            await self._planner.close()
+            self._planner = None
+        self._set_state("survey_settle", seconds=sc.settle_s, roll_deg=math.degrees(res.roll_rad),
+                        pitch_deg=math.degrees(res.pitch_rad), normal_std_mrad=res.fit.normal_std_mrad)
+        await self._watch(sc.settle_s)
+        info["survey_s"] = (self.clock.now_ns() - start_ns) * 1e-9
 
     async def _plan_landing(self, lead_s: float) -> None:
         """Plan the landing off the control tick and install it at t0.

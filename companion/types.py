@@ -53,6 +53,9 @@ class DistanceSample:
     min_m: float
     max_m: float
     below_min: bool = False
+    sensor_id: int = 0              # DISTANCE_SENSOR.id (several rangefinders: issue 18)
+    orientation: int = 25           # MAV_SENSOR_ORIENTATION: 25 PITCH_270 (down), 100 CUSTOM (see quaternion_wxyz)
+    quaternion_wxyz: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # CUSTOM: body +x -> look direction
 
 
 @dataclass(frozen=True, slots=True)

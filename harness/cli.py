@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from companion.cli import add_common_config
+from companion.cli import add_common_config, add_slope_source
 
 
 def register(sub: Any) -> None:
@@ -56,6 +56,7 @@ def _add_demo(sub: Any) -> None:
                            "(|error| means for the signed touchdown errors); no log")
     demo.add_argument("--signing-key", metavar="FILE",
                       help="run the lockstep link MAVLink-2-signed with this key file (64 hex digits, mode 600)")
+    add_slope_source(demo)
     add_common_config(demo)
     demo.set_defaults(handler=_run_demo)
 

@@ -48,6 +48,9 @@ class DemoOptions:
     start: str = "hover"            # hover: takeover above the slope; ground: full mission from the ground
     vehicle: Any = None             # sitl.vehicle_file.VehicleFile of the SITL's airframe (None: the paper's)
     telemetry_latency_ms: float = 0.0  # ms, PX4 -> companion link latency
+    # more sitl.plant.PlantConfig fields as (name, value) pairs (issue 18: relief, extra_rangefinders,
+    # range_faults, sensor_noise_std); applied after the ones above
+    plant_kw: tuple[tuple[str, Any], ...] = ()
 
 
 @dataclass
@@ -85,6 +88,10 @@ def build_sim(opts: DemoOptions, param_overrides: dict[str, float] | None = None
                               start_height_m=opts.height_m, wind_ned_m_s=(opts.wind_m_s, 0.0, 0.0),
                               gust_std_m_s=opts.gust_m_s)
     names = {f.name for f in dataclasses.fields(PlantConfig)}
+    for k, v in opts.plant_kw:
+        if k not in names:
+            raise ValueError(f"plant_kw: {k!r} is not a sitl.plant.PlantConfig field")
+        kw[k] = v
     if not opts.noise:
         for k in ("xi_force_std_n", "xi_torque_std_nm"):
             if k in names:
@@ -210,7 +217,8 @@ class LockstepRun:
         wall = time.perf_counter() - wall0
         truth = self.sim.result()
         tr = self.trace
-        metrics = compute_metrics(mres, truth, tr, self.sim_ns * 1e-9, wall)
+        metrics = compute_metrics(mres, truth, tr, self.sim_ns * 1e-9, wall,
+                                  true_normal_ned=self.sim.plant.world.plane_normal_ned)
         self.rec.log("/result", self.clock.now_ns(), {k: v for k, v in metrics.items()
                                                        if isinstance(v, (int, float, bool, str)) or v is None})
         return DemoResult(mres, truth, metrics, tr)

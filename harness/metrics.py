@@ -16,9 +16,12 @@ from companion.mission import MissionResult
 
 
 def compute_metrics(mres: MissionResult, truth: dict[str, Any], tr: dict[str, np.ndarray],
-                    sim_s: float, wall_s: float) -> dict[str, Any]:
+                    sim_s: float, wall_s: float,
+                    true_normal_ned: tuple[float, float, float] | None = None) -> dict[str, Any]:
     """The landing's figures from the mission result, the SITL's ground truth ``truth`` and the
-    per-tick trace ``tr`` (tracking errors over the planned window ``[t0, tf]``)."""
+    per-tick trace ``tr`` (tracking errors over the planned window ``[t0, tf]``). With a slope
+    survey (``slope.source = "auto"``) also the estimate and, given the SITL's plane normal
+    ``true_normal_ned``, its error (``slope_estimate_error_rad``); without one these keys are absent."""
     nan = float("nan")
     m: dict[str, Any] = {
         "landed_ok": bool(truth.get("landed_ok", False)) and mres.ok,
@@ -54,7 +57,29 @@ def compute_metrics(mres: MissionResult, truth: dict[str, Any], tr: dict[str, np
         m["roll_error_at_tf_rad"] = float(tr["roll"][k] - tr["ref_roll"][k])
     for key in ("roll_rmse_rad", "height_rmse_m", "height_error_at_tf_m"):
         m.setdefault(key, nan)
+    if mres.slope_estimate is not None:
+        m.update(slope_estimate_metrics(mres.slope_estimate, true_normal_ned))
     return m
+
+
+def slope_estimate_metrics(se: dict[str, Any], true_normal_ned: tuple[float, float, float] | None) -> dict[str, Any]:
+    """``slope_estimate_*`` figures of a survey: the estimate (deg), its 1-sigma uncertainty, the
+    verdict, the survey's duration, and the angle to the true normal (``None`` without a fit)."""
+    n = [float(v) for v in se.get("normal_ned", (math.nan,) * 3)]
+    err = None
+    if true_normal_ned is not None and all(math.isfinite(v) for v in n):
+        t = np.asarray(true_normal_ned, dtype=float)
+        c = float(np.dot(n, t) / (np.linalg.norm(n) * np.linalg.norm(t)))
+        err = math.acos(max(-1.0, min(1.0, c)))
+    deg = math.degrees
+    return {"slope_estimate_error_rad": err,
+            "slope_estimate_roll_deg": deg(se.get("roll_rad", math.nan)),
+            "slope_estimate_pitch_deg": deg(se.get("pitch_rad", math.nan)),
+            "slope_estimate_std_rad": se.get("normal_std_mrad", math.nan) * 1e-3,
+            "slope_estimate_ok": bool(se.get("ok", False)),
+            "slope_estimate_reason": se.get("refused_reason", ""),
+            "slope_estimate_n_valid": se.get("n_valid", 0),
+            "survey_s": se.get("survey_s", math.nan)}
 
 
 def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -84,8 +109,16 @@ def demo_table(rows: list[tuple[str, dict[str, Any]]]) -> str:
             ("touchdown_time_error_s", "touchdown time - tf (ms)", "{:.1f}", 1e3),
             ("touchdown_time_s", "touchdown time (s, sim)", "{:.3f}"),
             ("tf_s", "planned tf (s, sim)", "{:.3f}"),
+            ("slope_estimate_roll_deg", "slope estimate roll (deg)", "{:.3f}"),
+            ("slope_estimate_pitch_deg", "slope estimate pitch (deg)", "{:.3f}"),
+            ("slope_estimate_error_rad", "slope estimate error vs SITL (mrad)", "{:.2f}", 1e3),
+            ("slope_estimate_std_rad", "slope estimate 1-sigma (mrad)", "{:.2f}", 1e3),
+            ("survey_s", "survey duration (s, sim)", "{:.1f}"),
             ("sim_s", "simulated time (s)", "{:.1f}"),
             ("wall_s", "wall time (s)", "{:.1f}")]
+    # the survey's rows only when a run has one (slope.source = "auto")
+    keys = [k for k in keys if not k[0].startswith(("slope_estimate", "survey_"))
+            or any(k[0] in m for _, m in rows)]
     w0 = max(len(k[1]) for k in keys)
     head = f"{'':<{w0}}  " + "  ".join(f"{name:>12}" for name, _ in rows)
     lines = [head, "-" * len(head)]

@@ -104,6 +104,9 @@ class EstimatorConfig:
     kf_accel_std_no_imu_m_s2: float = 3.0
     kf_height_std_m: float = 0.01     # measurement noise of the height from LOCAL_POSITION_NED
     kf_vel_std_m_s: float = 0.03      # ... and of its rate
+    rangefinder_id: int = -1          # DISTANCE_SENSOR id fused for the height (the one at rangefinder_pos_frd_m,
+                                      # facing down); -1: the first downward one that reports. With several
+                                      # rangefinders (issue 18) the others serve the slope survey only.
 
     def __post_init__(self) -> None:
         from companion.errors import ConfigError
@@ -118,6 +121,8 @@ class EstimatorConfig:
                 raise ConfigError(f"estimator.{name} = {v!r}: expected a finite value > 0")
         if len(self.rangefinder_pos_frd_m) != 3 or not all(math.isfinite(v) for v in self.rangefinder_pos_frd_m):
             raise ConfigError("estimator.rangefinder_pos_frd_m: expected 3 finite numbers")
+        if not (-1 <= self.rangefinder_id <= 255):
+            raise ConfigError(f"estimator.rangefinder_id = {self.rangefinder_id!r}: expected -1 (the first) or 0..255")
 
 
 @dataclass(slots=True)
@@ -149,16 +154,27 @@ class Estimator:
     _vel_hist: deque = field(default_factory=lambda: deque(maxlen=32))
     _est_key: tuple = ()
     _est: StateEstimate | None = None
+    #: the plane offset is not updated from the rangefinder while True (the slope survey flies over a
+    #: surface whose normal is not known yet: the height stays relative to the prior plane)
+    freeze_plane: bool = False
+    range_id: int | None = None       # DISTANCE_SENSOR id being fused (cfg.rangefinder_id, or the first seen)
 
     def __post_init__(self) -> None:
         self.set_slope(self.cfg.slope_roll_rad, self.cfg.slope_pitch_rad)
         if self.cfg.landing_point_ned_m is not None:
             self.landing_point_ne = tuple(self.cfg.landing_point_ned_m)  # type: ignore[assignment]
 
-    def set_slope(self, roll_rad: float, pitch_rad: float) -> None:
+    def set_slope(self, roll_rad: float, pitch_rad: float, reseed: bool = False) -> None:
+        """Use the slope ``(roll, pitch)`` from now on. ``reseed``: restart the plane offset and the
+        height filter at once from the newest range, attitude and position samples (in flight: the
+        estimate stays ready; without, it waits for the next range sample)."""
         self._n = slope_normal_ned(roll_rad, pitch_rad)
         self.plane_c = None
         self.plane_c_rate, self.plane_c_t = 0.0, math.nan
+        if reseed and self.rng is not None:
+            self.kf_h = self.kf_v = math.nan
+            self.kf_t = None
+            self._fuse_range(self.rng, None)
 
     # ------------------------------------------------------------------ inputs
     def _reject(self, reason: str) -> bool:
@@ -185,6 +201,13 @@ class Estimator:
             self.pos = s
             self._kf_position(s)
         elif isinstance(s, DistanceSample):
+            if s.orientation != 25:
+                return False        # a tilted rangefinder: the slope survey's, not the height's
+            sid = self.range_id
+            if sid is None:
+                sid = self.range_id = s.sensor_id if self.cfg.rangefinder_id < 0 else self.cfg.rangefinder_id
+            if s.sensor_id != sid:
+                return False        # another downward rangefinder (its mount is not rangefinder_pos_frd_m)
             if s.below_min and math.isfinite(s.t_boot_s) and math.isnan(s.distance_m):
                 # the surface is closer than the sensor measures (on the ground, or about to be):
                 # the sensor is alive, the plane keeps its last offset
@@ -200,7 +223,8 @@ class Estimator:
             prev_t = self.rng.t_boot_s if self.rng is not None else None
             self.rng = s
             self._rng_hist.append((s.t_boot_s, s.distance_m))
-            self._fuse_range(s, prev_t)
+            if not self.freeze_plane:
+                self._fuse_range(s, prev_t)
         elif isinstance(s, ImuSample):
             a, g = s.acc_frd_m_s2, s.gyro_frd_rad_s
             if not math.isfinite(0.0 * s.t_boot_s + 0.0 * a[0] + 0.0 * a[1] + 0.0 * a[2]

@@ -14,6 +14,7 @@ from companion.types import AttitudeSample, DistanceSample, ImuSample, LocalPosi
 from mavcommon.px4 import px4_custom_mode  # noqa: F401 - part of this module's interface
 
 MAV_SENSOR_ROTATION_PITCH_270 = 25   # DISTANCE_SENSOR orientation "facing down"
+MAV_SENSOR_ROTATION_CUSTOM = 100     # DISTANCE_SENSOR orientation given by its quaternion
 MAV_AUTOPILOT_INVALID = 8
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
@@ -60,7 +61,9 @@ WRAPPED_NEGATIVE_CM = 0x8000
 
 
 def distance_from(m: Any) -> DistanceSample | None:
-    """DISTANCE_SENSOR (#132) facing down (orientation 25) -> metres; None for other orientations.
+    """DISTANCE_SENSOR (#132) facing down (orientation 25) or CUSTOM (100: a tilted one, its look
+    direction in ``quaternion``) -> metres, with the sensor's id; None for other orientations. The
+    estimator fuses one downward sensor (the slope survey uses all, issue 18).
 
     ``current_distance`` outside ``[min_distance, max_distance]`` (all in cm) gives NaN.
 
@@ -72,7 +75,7 @@ def distance_from(m: Any) -> DistanceSample | None:
     :data:`WRAPPED_NEGATIVE_CM` beyond ``max_distance`` is read as ``value - 65536`` cm: below the
     minimum, the surface at (or in) the sensor; with a minimum of 0 that is a range of 0.
     """
-    if m.orientation != MAV_SENSOR_ROTATION_PITCH_270:
+    if m.orientation != MAV_SENSOR_ROTATION_PITCH_270 and m.orientation != MAV_SENSOR_ROTATION_CUSTOM:
         return None
     raw = m.current_distance
     if raw >= WRAPPED_NEGATIVE_CM and raw > m.max_distance:
@@ -81,4 +84,8 @@ def distance_from(m: Any) -> DistanceSample | None:
     if cur < 0.0 and lo == 0.0:
         cur = 0.0
     dist = cur if lo <= cur <= hi else math.nan
-    return DistanceSample(m.time_boot_ms / 1e3, dist, lo, hi, cur < lo)
+    if m.orientation == MAV_SENSOR_ROTATION_PITCH_270:
+        return DistanceSample(m.time_boot_ms / 1e3, dist, lo, hi, cur < lo, int(getattr(m, "id", 0)))
+    q = getattr(m, "quaternion", None) or (0.0, 0.0, 0.0, 0.0)
+    return DistanceSample(m.time_boot_ms / 1e3, dist, lo, hi, cur < lo, int(getattr(m, "id", 0)), int(m.orientation),
+                          tuple(float(v) for v in q))
