@@ -139,8 +139,8 @@ class FlightCore:
         the filters from the current estimate), ``plan`` (snapshot for a landing at
         ``t0 = now + lead_s``), ``land`` (install that plan; without a ``plan`` before: plan with
         t0 = now), ``abort``; the slope survey's ``survey`` (fly ``[survey]``'s pattern from now,
-        the plane offset frozen) and ``set_slope`` (``roll_rad``, ``pitch_rad``: estimator and
-        controller use this slope from now on; ends the survey)."""
+        the plane offset frozen) and ``set_slope`` (``roll_rad``, ``pitch_rad``, ``offset_m``: estimator
+        and controller use this plane from now on; ends the survey)."""
         t_s = t_ns * 1e-9
         if name == "hold":
             est = self.estimator.estimate()
@@ -187,7 +187,8 @@ class FlightCore:
         elif name == "survey":
             self._start_survey(t_s)
         elif name == "set_slope":
-            self._set_slope(float(args["roll_rad"]), float(args["pitch_rad"]))
+            off = args.get("offset_m")
+            self._set_slope(float(args["roll_rad"]), float(args["pitch_rad"]), None if off is None else float(off))
         elif name == "abort":
             self.fault = self.fault or str(args.get("reason", "abort"))
             self.phase = Phase.ABORTED
@@ -234,7 +235,7 @@ class FlightCore:
         return Controller(old.config, Slope(roll_rad, pitch_rad, 0.0),
                           GearGeometry.symmetric(cfg.gear.radius_m, cfg.gear.height_m, layout=cfg.gear.layout))
 
-    def _set_slope(self, roll_rad: float, pitch_rad: float) -> None:
+    def _set_slope(self, roll_rad: float, pitch_rad: float, offset_m: float | None) -> None:
         """Estimator and controller on a new slope (the survey's estimate); the controller is a new
         one (its filters warm-start at the next tick and it holds there), with the latency in force."""
         prep = self._prepared_slope
@@ -250,7 +251,7 @@ class FlightCore:
             self.estimator.landing_point_ne = self._survey_lp
         self.survey_t0_s = None
         self.estimator.freeze_plane = False
-        self.estimator.set_slope(roll_rad, pitch_rad, reseed=True)
+        self.estimator.set_slope(roll_rad, pitch_rad, offset_m)
         self._hold_ref = None
         self.latency_tracker.reset()
 

@@ -428,7 +428,8 @@ class Mission:
         log.info("slope survey: %s", info)
         if prepared is None:
             raise FailsafeError(f"slope survey refused: {reason}")
-        await self._command_after_tick("set_slope", roll_rad=res.roll_rad, pitch_rad=res.pitch_rad)
+        await self._command_after_tick("set_slope", roll_rad=res.roll_rad, pitch_rad=res.pitch_rad,
+                                       offset_m=res.offset_m)
         if self._planner is not None:     # its controller was built for the prior slope
             await self._planner.close()
             self._planner = None

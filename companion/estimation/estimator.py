@@ -28,7 +28,9 @@ samples it runs as a constant-velocity filter with a larger process noise.
 
 Rejection rules (counted per reason in :attr:`Estimator.rejected`, never propagated): a sample with
 a non-finite field, a sample whose PX4 timestamp is not newer than the last accepted one of its
-kind (duplicate or late/out of order), a rangefinder sample out of its [min, max] range.
+kind (duplicate or late/out of order), a rangefinder sample out of its [min, max) range (max: no
+return), a range whose plane offset jumps by more than :data:`RANGE_GATE_M` (fewer than
+:data:`RANGE_GATE_RUN` in a row: an outlier; accepted but not fused, counted as ``range_outlier``).
 
 Touchdown evidence kept alongside (read by the contact detector, :mod:`companion.touchdown`):
 PX4's ``landed_state`` from EXTENDED_SYS_STATE (via :class:`~companion.types.VehicleStatus`), the
@@ -53,6 +55,12 @@ PLANE_RATE_GAP_S = 0.2
 #: the plane offset is extrapolated with its rate at most this far past the newest range sample (s;
 #: 5 range periods): a lost rangefinder freezes the plane instead of ramping it away
 PLANE_EXTRAPOLATE_S = 0.1
+#: a range reading whose plane offset is further than this (m) from the tracked one is an outlier
+#: (a blade of grass, dust: issue 18's rangefinder faults) and not fused, unless RANGE_GATE_RUN
+#: readings in a row are: then the surface (or the EKF's frame) really moved. 16x the 5 mm laser
+#: noise; between two 50 Hz samples the tracked offset moves by millimetres.
+RANGE_GATE_M = 0.08
+RANGE_GATE_RUN = 3
 
 
 def slope_normal_ned(slope_roll_rad: float, slope_pitch_rad: float) -> tuple[float, float, float]:
@@ -158,23 +166,26 @@ class Estimator:
     #: surface whose normal is not known yet: the height stays relative to the prior plane)
     freeze_plane: bool = False
     range_id: int | None = None       # DISTANCE_SENSOR id being fused (cfg.rangefinder_id, or the first seen)
+    _gate_run: int = 0                # range readings in a row outside RANGE_GATE_M
 
     def __post_init__(self) -> None:
         self.set_slope(self.cfg.slope_roll_rad, self.cfg.slope_pitch_rad)
         if self.cfg.landing_point_ned_m is not None:
             self.landing_point_ne = tuple(self.cfg.landing_point_ned_m)  # type: ignore[assignment]
 
-    def set_slope(self, roll_rad: float, pitch_rad: float, reseed: bool = False) -> None:
-        """Use the slope ``(roll, pitch)`` from now on. ``reseed``: restart the plane offset and the
-        height filter at once from the newest range, attitude and position samples (in flight: the
-        estimate stays ready; without, it waits for the next range sample)."""
+    def set_slope(self, roll_rad: float, pitch_rad: float, offset_m: float | None = None) -> None:
+        """Use the slope ``(roll, pitch)`` from now on. ``offset_m``: the plane's offset ``c`` (m,
+        ``n . x`` on the plane, the EKF's frame; the slope survey's fit): the plane and the height
+        filter restart from it at once (in flight: the estimate stays ready, and no single range
+        sample, which may be an outlier, decides it); without, they wait for the next range sample."""
         self._n = slope_normal_ned(roll_rad, pitch_rad)
         self.plane_c = None
         self.plane_c_rate, self.plane_c_t = 0.0, math.nan
-        if reseed and self.rng is not None:
+        if offset_m is not None and self.rng is not None and self.pos is not None:
+            self.plane_c, self.plane_c_t = float(offset_m), self.rng.t_boot_s
             self.kf_h = self.kf_v = math.nan
             self.kf_t = None
-            self._fuse_range(self.rng, None)
+            self._kf_position(self.pos)
 
     # ------------------------------------------------------------------ inputs
     def _reject(self, reason: str) -> bool:
@@ -216,7 +227,7 @@ class Estimator:
                 return True
             if not (math.isfinite(s.t_boot_s) and math.isfinite(s.distance_m)):
                 return self._reject("range_invalid")
-            if not (s.min_m <= s.distance_m <= s.max_m):
+            if not (s.min_m <= s.distance_m < s.max_m):    # max distance: PX4's "no return"
                 return self._reject("range_out_of_limits")
             if self.rng is not None and s.t_boot_s <= self.rng.t_boot_s:
                 return self._reject("range_not_newer")
@@ -255,6 +266,11 @@ class Estimator:
             self.plane_c, self.plane_c_rate, self.plane_c_t = c_meas, 0.0, s.t_boot_s
             self._kf_position(self.pos)   # start the height filter from the position we have
             return
+        if abs(c_meas - self.plane_at(s.t_boot_s)) > RANGE_GATE_M and self._gate_run < RANGE_GATE_RUN - 1:
+            self._gate_run += 1
+            self.rejected["range_outlier"] += 1
+            return
+        self._gate_run = 0
         dt = 0.1 if prev_t is None else s.t_boot_s - prev_t
         if dt > PLANE_RATE_GAP_S:   # after a gap: the offset only, the rate restarts from 0
             self.plane_c += min(1.0, 2.0 * dt / self.cfg.plane_tau_s) * (c_meas - self.plane_c)

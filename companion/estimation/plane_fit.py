@@ -56,6 +56,8 @@ class RangeRays:
     mount_frd_m : (n, 3) sensor position in body FRD relative to the position's origin (m)
     dir_frd : (n, 3) unit sensor direction in body FRD ((0, 0, 1) = straight down)
     range_m : (n,) measured distance (m), NaN if none
+    group : (n,) int or None, rays that share one position sample (their position error is one):
+        with ``PlaneFitConfig.group_std_m`` the final fit treats it as a nuisance per group (GLS)
     """
 
     pos_ned_m: np.ndarray
@@ -63,6 +65,7 @@ class RangeRays:
     mount_frd_m: np.ndarray
     dir_frd: np.ndarray
     range_m: np.ndarray
+    group: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         r = np.asarray(self.range_m, dtype=float).reshape(-1)
@@ -75,6 +78,11 @@ class RangeRays:
             if a.shape != (n, width):
                 raise DimensionError(f"{name}: expected shape ({n}, {width}), got {a.shape}")
             object.__setattr__(self, name, a)
+        if self.group is not None:
+            g = np.asarray(self.group).reshape(-1)
+            if g.shape != (n,):
+                raise DimensionError(f"group: expected shape ({n},), got {g.shape}")
+            object.__setattr__(self, "group", g)
 
 
 @dataclass(frozen=True, slots=True)
@@ -95,6 +103,7 @@ class PlaneFitConfig:
     footprint_radius_m: float = 0.35  # m, horizontal radius of the legs' footprint around the landing point
     max_slope_rad: float = math.radians(30.0)  # rad, steeper surfaces are refused
     max_normal_std_rad: float = 0.005  # rad, normal angle std above which the fit is refused
+    group_std_m: float = 0.0  # m, vertical std of the error a ray group shares (its position sample's); 0: plain LS
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.range_min_m < self.range_max_m):
@@ -244,7 +253,9 @@ def fit_plane(rays: RangeRays, cfg: PlaneFitConfig, rng: np.random.Generator) ->
     r = rays.range_m
     valid = np.isfinite(r) & (r > cfg.range_min_m) & (r < cfg.range_max_m)
     pts = hit_points_ned(rays)[valid]
-    pts = pts[np.isfinite(pts).all(axis=1)]
+    fin = np.isfinite(pts).all(axis=1)
+    pts = pts[fin]
+    groups = rays.group[valid][fin] if rays.group is not None and cfg.group_std_m > 0 else None
     n = len(pts)
     if n < cfg.min_points:
         return _failed("too few valid readings", n)
@@ -299,6 +310,10 @@ def fit_plane(rays: RangeRays, cfg: PlaneFitConfig, rng: np.random.Generator) ->
     dof = max(1, n_in - 3)
     sigma = max(float(np.sqrt(np.sum(res[inl] ** 2) / dof)), cfg.noise_floor_m)
     ai = a[inl]
+    if groups is not None:
+        gls = _grouped_ls(ai, d[inl], groups[inl], cfg.group_std_m, cfg.noise_floor_m)
+        if gls is not None:
+            coef, ai, sigma = gls
     try:
         cov = sigma * sigma * np.linalg.inv(ai.T @ ai)
     except np.linalg.LinAlgError:
@@ -322,6 +337,40 @@ def fit_plane(rays: RangeRays, cfg: PlaneFitConfig, rng: np.random.Generator) ->
         reason = "too uncertain"
     return PlaneFit(nvec, h, (gn, ge), cov, normal_std, float(math.sqrt(max(0.0, cov[0, 0]))), slope,
                     rms, foot_frac, frac, n, n_in, reason == "", reason)
+
+
+def _grouped_ls(a: np.ndarray, d: np.ndarray, groups: np.ndarray, group_std_m: float,
+                floor_m: float) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """Generalised least squares for rays whose groups share one error of std ``group_std_m`` on
+    top of their own (std ``sigma_r``, estimated from the spread within the groups): each group of
+    ``k`` is whitened by ``x - gamma mean(x)``, ``gamma = 1 - sqrt(sr^2 / (sr^2 + k sg^2))``, then
+    ordinary least squares. Returns (coef, whitened design, sigma_r), or None without groups of 2+."""
+    _, inv, counts = np.unique(groups, return_inverse=True, return_counts=True)
+    k = counts[inv].astype(float)
+    if not (k >= 2).any():
+        return None
+    ng = len(counts)
+
+    def gmean(x: np.ndarray) -> np.ndarray:
+        s = np.zeros((ng,) + x.shape[1:])
+        np.add.at(s, inv, x)
+        return (s / counts.reshape((-1,) + (1,) * (x.ndim - 1)))[inv]
+
+    # within-group residuals of the plain fit: the rays' own noise, free of the shared error
+    coef0 = _wls(a, d, np.ones(len(d)))
+    if coef0 is None:
+        return None
+    r = d - a @ coef0
+    rw = r - gmean(r)
+    multi = k >= 2
+    sr = max(float(np.sqrt(np.sum(rw[multi] ** 2) / max(1.0, float(np.sum(1.0 - 1.0 / k[multi]))))), floor_m)
+    gamma = 1.0 - np.sqrt(sr * sr / (sr * sr + k * group_std_m * group_std_m))
+    a2 = a - gamma[:, None] * gmean(a)
+    d2 = d - gamma * gmean(d)
+    coef = _wls(a2, d2, np.ones(len(d)))
+    if coef is None:
+        return None
+    return coef, a2, sr
 
 
 def _mad_sigma(res: np.ndarray) -> float:

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.errors import ConfigError
+from companion.estimation.estimator import slope_normal_ned
 from companion.estimation.plane_fit import (PlaneFit, PlaneFitConfig, RangeRays, fit_plane,
                                             normal_angle_error_rad, sensor_direction_frd)
 from companion.types import AttitudeSample, DistanceSample, LocalPositionSample
@@ -48,10 +49,10 @@ class SurveyConfig:
     they give are in the README ("Finding the slope").
     """
 
-    radius_m: float = 0.4              # m, largest distance of the pattern from the landing point (pattern size 2 R);
+    radius_m: float = 0.6              # m, largest distance of the pattern from the landing point (pattern size 2 R);
                                        #    keep it inside the surface you trust: the fit covers ~R + range x tilt
     turns: float = 1.0                 # -, laps of the rosette (more: more samples, longer survey)
-    speed_m_s: float = 0.5             # m/s, tangential speed at radius R; duration = 2 pi turns R / speed (5.0 s)
+    speed_m_s: float = 0.5             # m/s, tangential speed at radius R; duration = 2 pi turns R / speed (7.5 s)
     settle_s: float = 1.5              # s, hover at the landing point after the slope is set (the controller is
                                        #    redesigned for it and its RC re-converges); then the plan (mission.plan_lead_s)
     max_slope_deg: float = 30.0        # deg, steeper estimates are refused (the feet's friction angle: atan(mu))
@@ -65,6 +66,10 @@ class SurveyConfig:
     prior_bound_deg: float = 5.0       # deg, the estimate's normal must lie within this of the slope given as
                                        #    slope.roll_deg / pitch_deg (the prior: a phone inclinometer, a map)
     position_window_s: float = 0.2     # s, half-width of the local quadratic fit of LOCAL_POSITION_NED at each ray
+                                       #    (one rangefinder; with several, the rays of one instant share the
+                                       #    nearest position sample and its error is fitted out, position_std_m)
+    position_std_m: float = 0.01       # m, LOCAL_POSITION_NED's sample-to-sample noise (down; `companion identify`
+                                       #    measures it: estimator.kf_height_std_m); 0: plain least squares
     min_points: int = 60               # -, fewest valid rangefinder readings to fit at all
     rangefinders: tuple[tuple[float, float, float, float], ...] = ()
     # ^ (DISTANCE_SENSOR id, x, y, z in m, body FRD from the CoM) of each rangefinder besides the one
@@ -78,7 +83,7 @@ class SurveyConfig:
                              ("max_normal_std_rad", 1e-5, 0.5), ("max_residual_rms_m", 1e-4, 1.0),
                              ("inlier_tol_m", 1e-3, 1.0), ("min_inlier_fraction", 0.05, 1.0),
                              ("footprint_radius_m", 0.01, 5.0), ("prior_bound_deg", 0.0, 90.0),
-                             ("position_window_s", 0.0, 2.0)):
+                             ("position_window_s", 0.0, 2.0), ("position_std_m", 0.0, 1.0)):
             v = getattr(self, name)
             if not (math.isfinite(v) and lo <= v <= hi):
                 raise ConfigError(f"survey.{name} = {v!r}: allowed range [{lo}, {hi}]")
@@ -195,7 +200,9 @@ class SurveyCollector:
         return len(self._rays)
 
     def rays(self, position_window_s: float) -> RangeRays:
-        """Every reading so far as a :class:`RangeRays` (position smoothed, attitude nearest)."""
+        """Every reading so far as a :class:`RangeRays`, attitude nearest. With one rangefinder the
+        position is smoothed over ``position_window_s``; with several, each ray takes the nearest
+        position sample and ``group`` says which rays share it (the fit removes its error)."""
         n = len(self._rays)
         if n == 0 or not self._att_t or not self._pos_t:
             z = np.zeros((0, 3))
@@ -206,13 +213,24 @@ class SurveyCollector:
         if len(at) > 1:
             ia = np.where(np.abs(at[ia - 1] - t) < np.abs(at[ia] - t), ia - 1, ia)
         q = np.asarray(self._att_q)[ia]
-        pos = smooth_position(np.asarray(self._pos_t), np.asarray(self._pos, dtype=float), t, position_window_s)
+        pt = np.asarray(self._pos_t)
+        multi = len({r[1] for r in self._rays}) > 1
+        group = None
+        if multi:
+            ip = np.clip(np.searchsorted(pt, t), 1, len(pt) - 1) if len(pt) > 1 else np.zeros(n, dtype=int)
+            if len(pt) > 1:
+                ip = np.where(np.abs(pt[ip - 1] - t) < np.abs(pt[ip] - t), ip - 1, ip)
+            pos = np.asarray(self._pos, dtype=float)[ip]
+            pos = np.where((np.abs(pt[ip] - t) <= 0.05)[:, None], pos, np.nan)
+            group = ip
+        else:
+            pos = smooth_position(pt, np.asarray(self._pos, dtype=float), t, position_window_s)
         mounts = np.array([self.mounts[r[1]] for r in self._rays], dtype=float)
         dirs = np.array([r[2] for r in self._rays], dtype=float)
         rng = np.array([r[3] for r in self._rays], dtype=float)
         rng = np.where(np.isfinite(pos).all(axis=1), rng, np.nan)
         pos = np.where(np.isfinite(pos), pos, 0.0)
-        return RangeRays(pos, q, mounts, dirs, rng)
+        return RangeRays(pos, q, mounts, dirs, rng, group)
 
 
 @dataclass(frozen=True)
@@ -226,12 +244,14 @@ class SurveyResult:
     pitch_rad: float
     prior_error_rad: float               # angle between the estimate's normal and the prior's
     n_readings: int
+    offset_m: float = math.nan           # the plane as the estimator holds it: n . x on it (m, EKF frame)
 
     def to_dict(self) -> dict:
         """The ``/slope/estimate`` record and the mission result's ``slope_estimate``."""
         return {**self.fit.to_dict(), "ok": self.ok, "refused_reason": self.reason,
                 "roll_rad": self.roll_rad, "pitch_rad": self.pitch_rad,
-                "prior_error_rad": self.prior_error_rad, "n_readings": self.n_readings}
+                "prior_error_rad": self.prior_error_rad, "n_readings": self.n_readings,
+                "offset_m": self.offset_m}
 
 
 def fit_config(cfg: SurveyConfig, landing_point_ne_m: tuple[float, float], range_min_m: float,
@@ -242,7 +262,7 @@ def fit_config(cfg: SurveyConfig, landing_point_ne_m: tuple[float, float], range
                           min_points=int(cfg.min_points), min_inlier_fraction=cfg.min_inlier_fraction,
                           max_residual_rms_m=cfg.max_residual_rms_m, footprint_radius_m=cfg.footprint_radius_m,
                           max_slope_rad=math.radians(cfg.max_slope_deg),
-                          max_normal_std_rad=cfg.max_normal_std_rad)
+                          max_normal_std_rad=cfg.max_normal_std_rad, group_std_m=cfg.position_std_m)
 
 
 def survey_verdict(rays: RangeRays, cfg: SurveyConfig, landing_point_ne_m: tuple[float, float],
@@ -268,4 +288,8 @@ def survey_verdict(rays: RangeRays, cfg: SurveyConfig, landing_point_ne_m: tuple
     elif reason == "not planar under the footprint":
         reason = (f"not planar under the footprint: inliers {fit.inlier_fraction:.2f} (footprint "
                   f"{fit.footprint_inlier_fraction:.2f}), residual RMS {fit.residual_rms_m * 1e3:.1f} mm")
-    return SurveyResult(fit, reason == "", reason, roll, pitch, prior_err, len(rays.range_m))
+    # the estimator's plane {x : n . x = c} with n from (roll, pitch): through the fitted point
+    n = slope_normal_ned(roll, pitch)
+    lp = landing_point_ne_m
+    offset = n[0] * float(lp[0]) + n[1] * float(lp[1]) + n[2] * fit.height_down_m
+    return SurveyResult(fit, reason == "", reason, roll, pitch, prior_err, len(rays.range_m), offset)
