@@ -188,7 +188,8 @@ class FlightCore:
             self._start_survey(t_s)
         elif name == "set_slope":
             off = args.get("offset_m")
-            self._set_slope(float(args["roll_rad"]), float(args["pitch_rad"]), None if off is None else float(off))
+            self._set_slope(float(args["roll_rad"]), float(args["pitch_rad"]), None if off is None else float(off),
+                            t_s)
         elif name == "abort":
             self.fault = self.fault or str(args.get("reason", "abort"))
             self.phase = Phase.ABORTED
@@ -235,9 +236,10 @@ class FlightCore:
         return Controller(old.config, Slope(roll_rad, pitch_rad, 0.0),
                           GearGeometry.symmetric(cfg.gear.radius_m, cfg.gear.height_m, layout=cfg.gear.layout))
 
-    def _set_slope(self, roll_rad: float, pitch_rad: float, offset_m: float | None) -> None:
+    def _set_slope(self, roll_rad: float, pitch_rad: float, offset_m: float | None, t_s: float) -> None:
         """Estimator and controller on a new slope (the survey's estimate); the controller is a new
-        one (its filters warm-start at the next tick and it holds there), with the latency in force."""
+        one with the latency in force, continuing from the old one's filters (RC disturbance
+        estimates included), holding here."""
         prep = self._prepared_slope
         self._prepared_slope = None
         ctrl = prep[1] if prep is not None and prep[0] == (roll_rad, pitch_rad) else \
@@ -246,12 +248,15 @@ class FlightCore:
         if hasattr(ctrl, "set_latency") and old.latency_s != ctrl.latency_s:
             ctrl.set_latency(old.latency_s)
         ctrl.rc_enabled = old.rc_enabled
-        self.controller = ctrl
         if self._survey_lp is not None:
             self.estimator.landing_point_ne = self._survey_lp
         self.survey_t0_s = None
         self.estimator.freeze_plane = False
         self.estimator.set_slope(roll_rad, pitch_rad, offset_m)
+        est = self.estimator.estimate()
+        if est is not None and est.valid and est.is_finite() and hasattr(ctrl, "adopt_filters"):
+            ctrl.adopt_filters(old, est, t_s)
+        self.controller = ctrl
         self._hold_ref = None
         self.latency_tracker.reset()
 

@@ -28,7 +28,8 @@ FAULTS = RangeFaults(dropout_prob=0.03, out_of_range_prob=0.01, outlier_prob=0.0
 def test_survey_on_a_20deg_slope_in_wind_lands_as_with_the_slope_given():
     """20° roll slope, 2 m/s wind + 0.5 m/s gusts, SITL noise, seed 3: the estimate within 1.5 mrad
     and the touchdown attitude error within 1 mrad of the landing with the true slope given (the
-    two landings start ~9 s apart: wind, gusts and noise differ; MEASURED_20)."""
+    two landings start ~9 s apart: wind, gusts and noise differ). Measured: normal error 1.06 mrad
+    (1-sigma 0.65), survey 9.1 s, touchdown attitude error 1.58 mrad vs 2.32 mrad given."""
     case = SurveyCase(20.0, 90.0, 3, wind_m_s=2.0, gust_m_s=0.5)
     auto = fly(case, "auto")
     assert auto["mission_ok"], auto["mission_reason"]

@@ -440,6 +440,36 @@ class Controller:
         self._yaw_unw = yaw_u
         self._ch[3].warm(yaw_u, self._ch[3].m1, yaw_u)
 
+    _CHANNEL_STATE = ("x1", "x2", "z1", "z2", "m0", "m1", "yp", "vr")
+
+    def adopt_filters(self, other: "Controller", estimate: StateEstimate, t_s: float) -> None:
+        """Continue from ``other``'s filters (observers, RCs with their disturbance estimates,
+        input delay line, yaw unwrapping) and hold at ``estimate``: ``other`` is the same vehicle's
+        controller designed for another slope (the slope survey replaces the prior's design by the
+        estimate's), so its states mean the same here and the RC need not converge again.
+
+        Raises
+        ------
+        PlanError
+            Invalid estimate.
+        """
+        if not other._init or other._lateral != self._lateral or other._hist.maxlen != self._hist.maxlen:
+            self.rewarm(estimate)
+            self.hold(estimate, t_s=t_s)
+            return
+        for mine, theirs in zip(self._ch, other._ch):
+            for name in self._CHANNEL_STATE:
+                setattr(mine, name, getattr(theirs, name))
+        if self._lateral:
+            for mine, theirs in zip(self._lat, other._lat):
+                for name in self._CHANNEL_STATE + ("w_prev",):
+                    setattr(mine, name, getattr(theirs, name))
+        self._hist = deque(other._hist, maxlen=other._hist.maxlen)
+        self._yaw_raw, self._yaw_unw = other._yaw_raw, other._yaw_unw
+        self._cz, self._rho = other._cz, other._rho
+        self._init = True
+        self.hold(estimate, t_s=t_s)
+
     # ------------------------------------------------------------------ hot path
     def step(self, estimate: StateEstimate, t_s: float) -> tuple[RateThrustSetpoint, Diagnostics]:
         """One control tick.

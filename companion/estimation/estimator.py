@@ -266,12 +266,13 @@ class Estimator:
             self.plane_c, self.plane_c_rate, self.plane_c_t = c_meas, 0.0, s.t_boot_s
             self._kf_position(self.pos)   # start the height filter from the position we have
             return
-        if abs(c_meas - self.plane_at(s.t_boot_s)) > RANGE_GATE_M and self._gate_run < RANGE_GATE_RUN - 1:
+        dt = 0.1 if prev_t is None else s.t_boot_s - prev_t
+        if (dt <= PLANE_RATE_GAP_S and abs(c_meas - self.plane_at(s.t_boot_s)) > RANGE_GATE_M
+                and self._gate_run < RANGE_GATE_RUN - 1):   # (after a gap the offset is taken as it comes)
             self._gate_run += 1
             self.rejected["range_outlier"] += 1
             return
         self._gate_run = 0
-        dt = 0.1 if prev_t is None else s.t_boot_s - prev_t
         if dt > PLANE_RATE_GAP_S:   # after a gap: the offset only, the rate restarts from 0
             self.plane_c += min(1.0, 2.0 * dt / self.cfg.plane_tau_s) * (c_meas - self.plane_c)
             self.plane_c_rate = 0.0
