@@ -410,7 +410,7 @@ class Mission:
 
         def fit() -> Any:
             rays = col.rays(sc.position_window_s)
-            return survey_verdict(rays, sc, lp, prior, np.random.default_rng(0), rng_lim)
+            return survey_verdict(rays, sc, lp, prior, np.random.default_rng(0), rng_lim, col.group_std_m(sc))
         res = await _in_thread(fit) if realtime else fit()
         reason = res.reason
         prepared = None

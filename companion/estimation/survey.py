@@ -56,8 +56,9 @@ class SurveyConfig:
     settle_s: float = 1.5              # s, hover at the landing point after the slope is set (the controller is
                                        #    redesigned for it and its RC re-converges); then the plan (mission.plan_lead_s)
     max_slope_deg: float = 30.0        # deg, steeper estimates are refused (the feet's friction angle: atan(mu))
-    max_normal_std_rad: float = 0.003  # rad, 1-sigma uncertainty of the fitted normal above which it is refused
-                                       #    (the attitude error at touchdown adds it: the landing's bound is ~3 mrad)
+    max_normal_std_rad: float = 0.005  # rad, 1-sigma uncertainty of the fitted normal above which it is refused
+                                       #    (the touchdown attitude error adds it; success wants < 50 mrad, the precision
+                                       #    target 3 mrad needs several rangefinders: one gives ~4 mrad, README)
     max_residual_rms_m: float = 0.02   # m, planarity: RMS of the inliers' vertical residuals (roughness, small relief)
     inlier_tol_m: float = 0.03         # m, a ray within this of the plane (vertically) is an inlier (~5 x the noise)
     min_inlier_fraction: float = 0.9   # -, fewer inliers (overall or under the footprint): not one plane
@@ -199,6 +200,15 @@ class SurveyCollector:
     def n_readings(self) -> int:
         return len(self._rays)
 
+    def group_std_m(self, cfg: SurveyConfig) -> float:
+        """Std (m) of the position error the rays of one group share (see :meth:`rays`): the raw
+        sample's (``position_std_m``) with several rangefinders; with one, the smoothed position's,
+        ``1.5 position_std_m / sqrt(samples per window)`` (a quadratic fit's centre value)."""
+        if len({r[1] for r in self._rays}) > 1 or cfg.position_window_s <= 0 or len(self._pos_t) < 2:
+            return cfg.position_std_m
+        rate = (len(self._pos_t) - 1) / max(1e-9, self._pos_t[-1] - self._pos_t[0])
+        return 1.5 * cfg.position_std_m / math.sqrt(max(1.0, 2.0 * cfg.position_window_s * rate))
+
     def rays(self, position_window_s: float) -> RangeRays:
         """Every reading so far as a :class:`RangeRays`, attitude nearest. With one rangefinder the
         position is smoothed over ``position_window_s``; with several, each ray takes the nearest
@@ -225,6 +235,10 @@ class SurveyCollector:
             group = ip
         else:
             pos = smooth_position(pt, np.asarray(self._pos, dtype=float), t, position_window_s)
+            if position_window_s > 0:
+                # the smoothed position's error is shared by the rays of one window: fitted as a
+                # group (blocks of the window's length), its std from the window's sample count
+                group = np.floor((t - t[0]) / (2.0 * position_window_s)).astype(int)
         mounts = np.array([self.mounts[r[1]] for r in self._rays], dtype=float)
         dirs = np.array([r[2] for r in self._rays], dtype=float)
         rng = np.array([r[3] for r in self._rays], dtype=float)
@@ -255,22 +269,25 @@ class SurveyResult:
 
 
 def fit_config(cfg: SurveyConfig, landing_point_ne_m: tuple[float, float], range_min_m: float,
-               range_max_m: float) -> PlaneFitConfig:
-    """The plane fit's thresholds from ``[survey]`` (range limits from the sensor's messages)."""
+               range_max_m: float, group_std_m: float | None = None) -> PlaneFitConfig:
+    """The plane fit's thresholds from ``[survey]`` (range limits from the sensor's messages;
+    ``group_std_m`` default ``position_std_m``, see :meth:`SurveyCollector.group_std_m`)."""
     return PlaneFitConfig(landing_point_ne_m=(float(landing_point_ne_m[0]), float(landing_point_ne_m[1])),
                           range_min_m=range_min_m, range_max_m=range_max_m, inlier_tol_m=cfg.inlier_tol_m,
                           min_points=int(cfg.min_points), min_inlier_fraction=cfg.min_inlier_fraction,
                           max_residual_rms_m=cfg.max_residual_rms_m, footprint_radius_m=cfg.footprint_radius_m,
                           max_slope_rad=math.radians(cfg.max_slope_deg),
-                          max_normal_std_rad=cfg.max_normal_std_rad, group_std_m=cfg.position_std_m)
+                          max_normal_std_rad=cfg.max_normal_std_rad,
+                          group_std_m=cfg.position_std_m if group_std_m is None else group_std_m)
 
 
 def survey_verdict(rays: RangeRays, cfg: SurveyConfig, landing_point_ne_m: tuple[float, float],
                    prior_normal_ned: tuple[float, float, float], rng: np.random.Generator,
-                   range_limits_m: tuple[float, float] = (0.05, 8.0)) -> SurveyResult:
+                   range_limits_m: tuple[float, float] = (0.05, 8.0),
+                   group_std_m: float | None = None) -> SurveyResult:
     """Fit the plane and judge it: the fit's own verdict (planar, steepness, uncertainty), then the
     prior bound. ``range_limits_m``: the sensors' (min, max) distance (DISTANCE_SENSOR)."""
-    fit = fit_plane(rays, fit_config(cfg, landing_point_ne_m, *range_limits_m), rng)
+    fit = fit_plane(rays, fit_config(cfg, landing_point_ne_m, *range_limits_m, group_std_m), rng)
     nan = math.nan
     if not math.isfinite(fit.slope_rad):
         return SurveyResult(fit, False, fit.reason or "no fit", nan, nan, nan, len(rays.range_m))
