@@ -54,7 +54,8 @@ class SurveyConfig:
     turns: float = 1.0                 # -, laps of the rosette (more: more samples, longer survey)
     speed_m_s: float = 0.5             # m/s, tangential speed at radius R; duration = 2 pi turns R / speed (7.5 s)
     settle_s: float = 1.5              # s, hover at the landing point after the slope is set (the controller is
-                                       #    redesigned for it and its RC re-converges); then the plan (mission.plan_lead_s)
+                                       #    redesigned for it, continuing from the prior design's filters; the
+                                       #    vehicle comes to rest from the pattern); then the plan (mission.plan_lead_s)
     max_slope_deg: float = 30.0        # deg, steeper estimates are refused (the feet's friction angle: atan(mu))
     max_normal_std_rad: float = 0.005  # rad, 1-sigma uncertainty of the fitted normal above which it is refused
                                        #    (the touchdown attitude error adds it; success wants < 50 mrad, the precision

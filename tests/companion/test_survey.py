@@ -69,9 +69,11 @@ def test_collector_and_verdict_fit_a_synthetic_plane_and_skip_unknown_ids():
     col, n_true = _flat_survey()
     assert col.n_readings == 400 and col.unknown_ids == {7: 400}
     rays = col.rays(0.2)
-    cfg = SurveyConfig(prior_bound_deg=5.0)
+    cfg = SurveyConfig(prior_bound_deg=5.0, position_std_m=0.0)      # exact positions here
+    assert col.group_std_m(cfg) == 0.0 and col.group_std_m(SurveyConfig()) == pytest.approx(
+        1.5 * 0.01 / math.sqrt(0.4 * 50), rel=1e-3)                   # 50 Hz positions, +-0.2 s
     res = survey_verdict(rays, cfg, (0.0, 0.0), slope_normal_ned(math.radians(10.0), 0.0),
-                         np.random.default_rng(0))
+                         np.random.default_rng(0), group_std_m=col.group_std_m(cfg))
     assert res.ok, res.reason
     err = math.acos(min(1.0, float(np.dot(res.fit.normal_ned, n_true))))
     assert err < 2e-3
@@ -85,10 +87,11 @@ def test_verdict_refuses_outside_the_prior_bound_steeper_and_uncertain():
     col, _ = _flat_survey(12.0)
     rays = col.rays(0.2)
     level = slope_normal_ned(0.0, 0.0)
-    res = survey_verdict(rays, SurveyConfig(prior_bound_deg=5.0), (0.0, 0.0), level, np.random.default_rng(0))
-    assert not res.ok and res.reason.startswith("outside the prior bound: 12.0°")
-    res = survey_verdict(rays, SurveyConfig(prior_bound_deg=20.0, max_slope_deg=10.0), (0.0, 0.0), level,
+    res = survey_verdict(rays, SurveyConfig(prior_bound_deg=5.0, position_std_m=0.0), (0.0, 0.0), level,
                          np.random.default_rng(0))
+    assert not res.ok and res.reason.startswith("outside the prior bound: 12.0°")
+    res = survey_verdict(rays, SurveyConfig(prior_bound_deg=20.0, max_slope_deg=10.0, position_std_m=0.0),
+                         (0.0, 0.0), level, np.random.default_rng(0))
     assert not res.ok and res.reason.startswith("steeper than max: 12.0°")
     res = survey_verdict(rays, SurveyConfig(prior_bound_deg=20.0, max_normal_std_rad=1e-5), (0.0, 0.0), level,
                          np.random.default_rng(0))
