@@ -393,7 +393,7 @@ class Mission:
         mounts[primary] = tuple(cfg.estimator.rangefinder_pos_frd_m)
         col = SurveyCollector(mounts)
         lateral = cfg.controller.lateral_enabled
-        seconds = sc.duration_s if lateral else 0.0
+        seconds = sc.duration_s     # without the lateral channels: a hover over the point that long
         start_ns = self.clock.now_ns()
         self._set_state("survey", seconds=seconds, radius_m=sc.radius_m if lateral else 0.0,
                         rangefinders=sorted(mounts))
