@@ -22,6 +22,10 @@ Fit
    (at least ``noise_floor_m``), so it includes range noise, attitude and position noise as far as
    they show in the residuals. The normal's angle std (rad) is ``sqrt(trace(cov_g)) cos^2(slope)``
    (small-angle: the normal turns by ``d(atan |g|)`` per unit of gradient).
+5. With ``RangeRays.group`` and ``PlaneFitConfig.group_std_m > 0`` (rays that share one position
+   sample, whose error they share): generalised least squares on the inliers instead
+   (:func:`_grouped_ls`), its covariance from the rays' own noise (issue 18's survey: several
+   rangefinders per instant, or one rangefinder and a smoothed position).
 
 Verdict
 -------
