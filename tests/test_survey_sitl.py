@@ -42,8 +42,9 @@ def test_survey_on_a_20deg_slope_in_wind_lands_as_with_the_slope_given():
     assert abs(auto["touchdown_attitude_error_rad"] - given["touchdown_attitude_error_rad"]) <= 1.0e-3
 
 
-@pytest.mark.parametrize("incl, az, seed, faults", [(25.0, 205.0, 1, RangeFaults()), (12.0, 320.0, 2, FAULTS)],
-                         ids=["25deg", "12deg-faults"])
+@pytest.mark.parametrize("incl, az, seed, faults", [
+    pytest.param(25.0, 205.0, 1, RangeFaults(), marks=pytest.mark.slow), (12.0, 320.0, 2, FAULTS)],
+    ids=["25deg", "12deg-faults"])
 def test_survey_on_compound_slopes(incl, az, seed, faults):
     """Fall line off the axes (roll and pitch), 2 m/s wind + gusts; the second with 3 % dropouts,
     1 % out of range, 1 % outliers on every rangefinder. Measured: 0.19 mrad (1-sigma 0.57) and
@@ -78,6 +79,7 @@ def test_rangefinder_that_mostly_drops_out_refuses_cleanly():
     assert not (m["touchdown_time_s"] == m["touchdown_time_s"])
 
 
+@pytest.mark.slow
 def test_demo_slope_auto_single_rangefinder_json_and_replay(tmp_path):
     """``companion demo --slope auto`` (the vehicle's one rangefinder, prior = the demo's 10°): the
     new JSON keys, the estimate in the table, and the log replays bit for bit (``set_slope``
