@@ -19,6 +19,7 @@ from companion.errors import ConfigError
 from companion.estimation.estimator import EstimatorConfig
 from companion.estimation.latency import LatencyConfig
 from companion.estimation.survey import SurveyConfig
+from companion.goaround import GoAroundConfig
 from companion.identify.config import IdentifyConfig
 from companion.touchdown import TouchdownConfig
 
@@ -201,6 +202,7 @@ class AppConfig:
     controller: Any = field(default_factory=_controller_default)
     identify: IdentifyConfig = field(default_factory=IdentifyConfig)   # `companion identify` only
     survey: SurveyConfig = field(default_factory=SurveyConfig)   # slope survey (slope.source = "auto")
+    goaround: GoAroundConfig = field(default_factory=GoAroundConfig)   # climb back and retry before the commit point
 
     def __post_init__(self) -> None:
         # one source of truth: the loop rate and the landing horizon are set in [loop] and

@@ -169,6 +169,8 @@ class Controller:
             self.lateral_height_stationary = ld.height_stationary
             self._lat = [LateralAxis(ld.observers[ax], ld.compensators[ax], ld.drag) for ax in AXES]
             self._tap_att, self._tap_z = ld.tap_att, ld.tap_z
+            tb = config.lateral.max_correction_tilt_rad
+            self._tilt_budget: float | None = tb if math.isfinite(tb) else None
             # constants of the per-tick lateral measurement and slope rise
             self._lat_nh, self._gain_z, self._lat_cs, self._lat_g = ld.n_up, ld.gain_z, ld.heading_cs, ld.g
         self.reset()
@@ -299,7 +301,7 @@ class Controller:
             # the coupled laws replace the pitch (forward axis) and roll (right axis) channel laws
             for law, ci, lat in zip(lateral, _AXIS_CHANNELS, self._lat):
                 self._ch[ci].load_coupled(law)
-                lat.load(law.gains, law.g_acc, law.pos_ref)
+                lat.load(law.gains, law.g_acc, law.pos_ref, law.vel_ref, law.tilt_per_pos, law.tilt_per_vel)
         self._lqt = plans
         self._lateral_laws = lateral
         self._t0 = t0
@@ -335,6 +337,30 @@ class Controller:
             lateral = lateral_hold_laws(self._design, p_hold, (p, r))
         self._plan = None
         self._install(plans, float(t_s), 0, lateral)
+
+    def retarget_height(self, height_m: float, rate_m_s: float = 0.0) -> None:
+        """Move the height target of the hold in force to ``height_m`` (m), moving at ``rate_m_s``
+        (m/s, up), keeping everything else.
+
+        Cheap (two list entries; a go-around's climb calls it every tick): the stationary hold law's
+        feed-forward is linear in its target (``ff = ff_per_y y``), and the rate enters as the
+        velocity state's reference (``+ k2 rate``: the law then feeds back the velocity error, a
+        moving target is tracked without the lag ``rate k2 / k1``). Only while holding (after
+        :meth:`hold`, no plan in force).
+
+        Raises
+        ------
+        PlanError
+            A landing plan is in force, or ``height_m`` is not finite.
+        """
+        if self._plan is not None or self._n != 0:
+            raise PlanError("retarget_height: only while holding (a landing plan is in force)")
+        if not (math.isfinite(height_m) and math.isfinite(rate_m_s)):
+            raise PlanError(f"retarget_height: expected a finite height and rate, got {height_m!r}, {rate_m_s!r}")
+        ch = self._ch[0]
+        ff = float(self._design.stationary[CHANNELS[0]].ff_per_y[0, 0]) * height_m + ch.k2[0] * rate_m_s
+        ch.ff = [ff, ff]
+        ch.yr = [height_m, height_m]
 
     def plan(self, estimate: StateEstimate, t0_s: float) -> LandingPlan:
         """Plan the landing from the estimate's outputs, starting at ``t0_s``, and sweep the LQT.
@@ -407,6 +433,22 @@ class Controller:
         for ax, law in zip(AXES, self._lateral_laws):
             x = predict_lateral(law, self.lateral_discrete[ax], np.array(states[ax]), self._idx)
             out[ax] = (float(x[0] - law.pos_ref[-1]), float(x[1] - law.vel_ref[-1]))
+        return out
+
+    def lateral_tracking(self) -> dict[str, tuple[float, float, float, float]] | None:
+        """Lateral mode with a plan: per axis the filters' position and velocity error against the
+        plan's row now, and the planned position and velocity at ``tf`` (m, m/s; heading frame).
+
+        Cheap (no prediction over the remaining rows, unlike :meth:`lateral_touchdown_prediction`):
+        for a per-tick check on the control thread. None while holding.
+        """
+        if self._lateral_laws is None or self._plan is None or not self._init:
+            return None
+        out = {}
+        for ax, law, lat in zip(AXES, self._lateral_laws, self._lat):
+            i = min(self._idx, law.pos_ref.shape[0] - 1)
+            out[ax] = (lat.x1 - float(law.pos_ref[i]), lat.x2 - float(law.vel_ref[i]),
+                       float(law.pos_ref[-1]), float(law.vel_ref[-1]))
         return out
 
     # ------------------------------------------------------------------ filters
@@ -605,6 +647,10 @@ class Controller:
                 u0a = ch0.ff[i] - ch0.k1[i] * h1 - ch0.k2[i] * h2
             u0c -= lf.kp[i] * lf.x1 + lf.kv[i] * lf.x2 + lf.kd[i] * df
             u0b -= lr.kp[i] * lr.x1 + lr.kv[i] * lr.x2 + lr.kd[i] * dr
+            budget = self._tilt_budget
+            if budget is not None:      # the correction toward the plan within the tilt budget
+                u0c += lf.bounded_correction(i, budget, self._dt)
+                u0b += lr.bounded_correction(i, budget, self._dt)
             u0a -= cz_now
         va, vb, vc, vd = ch0.vr, ch1.vr, ch2.vr, ch3.vr
         if self._rc_enabled:
