@@ -141,6 +141,10 @@ class FlightCore:
         self.commit_state: dict[str, float] | None = None   # the approach at its commit point (diagnostics)
         self._slope_n = slope_normal_ned(math.radians(cfg.slope.roll_deg), math.radians(cfg.slope.pitch_deg))
         self._slope_tilt = math.acos(max(-1.0, min(1.0, -self._slope_n[2])))
+        # slope survey (issue 18): pattern start (controller time) and the landing point it circles
+        self.survey_t0_s: float | None = None
+        self._survey_lp: tuple[float, float] | None = None
+        self._prepared_slope: tuple[tuple[float, float], Any] | None = None
 
     # ------------------------------------------------------------------ inputs
     def on_sample(self, sample: Sample, t_ns: int) -> None:
@@ -151,7 +155,9 @@ class FlightCore:
         """Mission commands: ``hold`` (start holding here), ``rewarm`` (OFFBOARD engaged: restart
         the filters from the current estimate), ``plan`` (snapshot for a landing at
         ``t0 = now + lead_s``), ``land`` (install that plan; without a ``plan`` before: plan with
-        t0 = now), ``abort``."""
+        t0 = now), ``abort``; the slope survey's ``survey`` (fly ``[survey]``'s pattern from now,
+        the plane offset frozen) and ``set_slope`` (``roll_rad``, ``pitch_rad``, ``offset_m``: estimator
+        and controller use this plane from now on; ends the survey)."""
         t_s = t_ns * 1e-9
         if name == "hold":
             est = self.estimator.estimate()
@@ -197,11 +203,84 @@ class FlightCore:
                         and self._hold_ref is not None and self._tracking_fault(est, self._hold_ref) is not None):
                     self.controller.hold(est, t_s=t_s)
             self.engaged = True
+        elif name == "survey":
+            self._start_survey(t_s)
+        elif name == "set_slope":
+            off = args.get("offset_m")
+            self._set_slope(float(args["roll_rad"]), float(args["pitch_rad"]), None if off is None else float(off),
+                            t_s)
         elif name == "abort":
             self.fault = self.fault or str(args.get("reason", "abort"))
             self.phase = Phase.ABORTED
         else:
             raise ValueError(f"unknown core command {name!r}")
+
+    # ------------------------------------------------------------- slope survey
+    def _start_survey(self, t_s: float) -> None:
+        """Start the survey pattern: the hold point moves along :func:`pattern_offset_ne` from the
+        landing point (lateral mode; otherwise the vehicle just holds), and the plane offset is
+        frozen so the height stays relative to the prior plane while the ground under it changes."""
+        e = self.estimator
+        if e.landing_point_ne is None:
+            raise RuntimeError("survey requested before hold")
+        self._survey_lp = (float(e.landing_point_ne[0]), float(e.landing_point_ne[1]))
+        self.survey_t0_s = t_s if self.cfg.controller.lateral_enabled else None
+        if e.plane_c is not None and e.pos is not None:
+            e.plane_c, e.plane_c_rate = e.plane_at(e.pos.t_boot_s), 0.0
+        e.freeze_plane = True
+
+    def _survey_move(self, t_s: float) -> None:
+        from companion.estimation.survey import pattern_offset_ne
+        assert self.survey_t0_s is not None and self._survey_lp is not None
+        t = t_s - self.survey_t0_s
+        dn, de = pattern_offset_ne(t, self.cfg.survey)
+        lp = self._survey_lp
+        self.estimator.landing_point_ne = (lp[0] + dn, lp[1] + de)
+        if t >= self.cfg.survey.duration_s:
+            self.estimator.landing_point_ne = lp
+            self.survey_t0_s = None
+
+    def prepare_slope(self, roll_rad: float, pitch_rad: float) -> Any:
+        """Build the controller for a slope (heavy: ~0.3 s; writes nothing the tick reads, so a
+        worker thread may run it); ``set_slope`` with the same angles installs it."""
+        ctrl = self._build_controller(roll_rad, pitch_rad)
+        self._prepared_slope = ((roll_rad, pitch_rad), ctrl)
+        return ctrl
+
+    def _build_controller(self, roll_rad: float, pitch_rad: float) -> Any:
+        from companion.controller.pipeline import Controller  # noqa: PLC0415 (heavy import)
+        from companion.controller.reference import GearGeometry, Slope
+        cfg = self.cfg
+        old = self.controller
+        return Controller(old.config, Slope(roll_rad, pitch_rad, 0.0),
+                          GearGeometry.symmetric(cfg.gear.radius_m, cfg.gear.height_m, layout=cfg.gear.layout))
+
+    def _set_slope(self, roll_rad: float, pitch_rad: float, offset_m: float | None, t_s: float) -> None:
+        """Estimator and controller on a new slope (the survey's estimate); the controller is a new
+        one with the latency in force, continuing from the old one's filters (RC disturbance
+        estimates included), holding here."""
+        prep = self._prepared_slope
+        self._prepared_slope = None
+        ctrl = prep[1] if prep is not None and prep[0] == (roll_rad, pitch_rad) else \
+            self._build_controller(roll_rad, pitch_rad)
+        old = self.controller
+        if hasattr(ctrl, "set_latency") and old.latency_s != ctrl.latency_s:
+            ctrl.set_latency(old.latency_s)
+        ctrl.rc_enabled = old.rc_enabled
+        if self._survey_lp is not None:
+            self.estimator.landing_point_ne = self._survey_lp
+        self.survey_t0_s = None
+        self.estimator.freeze_plane = False
+        self.estimator.set_slope(roll_rad, pitch_rad, offset_m)
+        if hasattr(self, "_slope_n"):      # the go-around's climb and levelling geometry
+            self._slope_n = slope_normal_ned(roll_rad, pitch_rad)
+            self._slope_tilt = math.acos(max(-1.0, min(1.0, -self._slope_n[2])))
+        est = self.estimator.estimate()
+        if est is not None and est.valid and est.is_finite() and hasattr(ctrl, "adopt_filters"):
+            ctrl.adopt_filters(old, est, t_s)
+        self.controller = ctrl
+        self._hold_ref = None
+        self.latency_tracker.reset()
 
     def _apply_latency(self) -> None:
         """Freeze the online latency estimate for the landing about to be planned: the controller's
@@ -282,6 +361,8 @@ class FlightCore:
     def tick(self, t_ns: int) -> TickResult:
         self.ticks += 1
         t_s = t_ns * 1e-9
+        if self.survey_t0_s is not None:
+            self._survey_move(t_s)
         est = self.estimator.estimate()
         if self.phase in (Phase.IDLE, Phase.ABORTED) or est is None:
             return TickResult(None, self.phase, est, None, self.fault)
