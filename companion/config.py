@@ -110,7 +110,12 @@ class MissionConfig:
     max_start_height_m: float = 5.0
     max_start_tilt_deg: float = 10.0
     cut_thrust: float = 0.05                   # after touchdown (<= MPC_MANTHR_MIN + 0.01 for PX4's land detector)
-    touchdown_hold_s: float = 0.05             # gear down: ramp to cut_thrust over this time (longer: it bounces and slides)
+    # gear down: ramp to cut_thrust over this time. 0 = step (the motors' own lag is the ramp). Physics: with
+    # the body on the slope normal, friction holds the vehicle only once thrust T <= m g (cos θ - sin θ / μ)
+    # (0.23 m g at 22°, μ 0.53): every ms of ramp above it accelerates it downhill at up to g sin θ. Measured on
+    # 80 runs of the 1000-run campaign (40 slid, 40 ok): 0.05 s -> 0: slid 9 -> 17 of 40 ok, 37 -> 39 of 40 ok,
+    # median slide 64 -> 32 mm, none worse (the 0.3 s ramp before lifted it off again: slid 25 mm at 10°)
+    touchdown_hold_s: float = 0.0
     touchdown_timeout_hold_s: float = 0.5      # contact sensed after the planned touchdown came by timeout: the slower ramp
     touchdown_detect_m: float = 0.004          # from tf on: planned touchdown reached once height <= touchdown height + this
     touchdown_timeout_s: float = 0.5           # ... or this long after tf; then sink until contact is sensed ([touchdown])
