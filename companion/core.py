@@ -23,6 +23,8 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import logging
+
 import numpy as np
 
 from companion.config import AppConfig
@@ -31,7 +33,9 @@ from companion import touchdown as td
 from companion.estimation.estimator import Estimator, EstimatorConfig, slope_normal_ned
 from companion.estimation.latency import DelayFit, LatencyTracker, rate_delay_from_fit
 from companion.link.base import Sample
-from companion.types import AttitudeSample, RateThrustSetpoint, StateEstimate
+from companion.types import AttitudeSample, ImuSample, LocalPositionSample, RateThrustSetpoint, StateEstimate
+
+log = logging.getLogger(__name__)
 
 
 #: the plan's final sink rate is the mean slope of its height reference over this long before tf
@@ -105,6 +109,10 @@ class FlightCore:
         self._plan_sink = math.nan
         self._prev_ref: tuple[float, float] | None = None
         self.hover_thrust_meas: float | None = None
+        # the fast paths' cues measured in the settle hover, and the thresholds they give
+        self.td_noise = td.NoiseStats()
+        self.td_fast: td.FastThresholds | None = None
+        self._td_fast_n = -1
         lag_ticks = 1 + int(cfg.touchdown.thrust_lag_s * 1e9 / cfg.loop.period_ns)
         self._thrust_hist: collections.deque[float] = collections.deque(maxlen=lag_ticks)
         support_ticks = max(1, int(round(cfg.touchdown.support_window_s * 1e9 / cfg.loop.period_ns)))
@@ -144,8 +152,11 @@ class FlightCore:
 
     # ------------------------------------------------------------------ inputs
     def on_sample(self, sample: Sample, t_ns: int) -> None:
-        if self.estimator.update(sample) and isinstance(sample, AttitudeSample):
-            self.last_att_rx_ns = t_ns
+        if self.estimator.update(sample):
+            if isinstance(sample, AttitudeSample):
+                self.last_att_rx_ns = t_ns
+            elif self.phase is Phase.HOLD and self.engaged:
+                self._measure_noise(sample)
 
     def command(self, name: str, t_ns: int, **args: Any) -> None:
         """Mission commands: ``hold`` (start holding here), ``rewarm`` (OFFBOARD engaged: restart
@@ -480,10 +491,11 @@ class FlightCore:
         if not armed:
             return None
         x = self._touchdown_input(est, t_s)
-        dec = td.step(tcfg, self.td_state, x)
+        fast = self._fast_thresholds()
+        dec = td.step(tcfg, self.td_state, x, fast)
         self.td_state = dec.state
         sink = self.sink_start_s is not None
-        self.td_diag = {**dec.diag(), "td_acc_up_m_s2": x.acc_up_m_s2, "td_thrust_ratio": x.thrust_ratio,
+        self.td_diag = {**dec.diag(), **fast.diag(), "td_acc_up_m_s2": x.acc_up_m_s2, "td_thrust_ratio": x.thrust_ratio,
                         "td_range_rate_m_s": x.range_rate_m_s, "td_vz_up_m_s": x.vz_up_m_s, "td_impulse_m_s": x.impulse_m_s, "td_sink_hold": float(sink), "td_sink_m_s": self.sink_m_s,
                         "td_sink_elapsed_s": t_s - self.sink_start_s if sink else 0.0,
                         "td_bound_s": self.sink_bound_s}
@@ -522,6 +534,29 @@ class FlightCore:
         sp = RateThrustSetpoint(sp.roll_rate_rad_s, sp.pitch_rate_rad_s, sp.yaw_rate_rad_s, thrust)
         est_c = dataclasses.replace(est, height_m=self.controller.touchdown_height_m + est.height_m - h_ref)
         return sp, est_c
+
+    def _measure_noise(self, sample: Sample) -> None:
+        """Settle hover (held, engaged): one IMU or position sample of the fast paths' cues."""
+        e = self.estimator
+        if isinstance(sample, ImuSample) and e.acc_up is not None:
+            self.td_noise = td.add_acc(self.td_noise, sample.t_boot_s, e.acc_up)
+        elif isinstance(sample, LocalPositionSample):
+            w = self.cfg.touchdown.impulse_window_s
+            self.td_noise = td.add_impulse(self.td_noise, sample.t_boot_s, e.velocity_impulse(w),
+                                           e.velocity_impulse(w, lag=1))
+
+    def _fast_thresholds(self) -> td.FastThresholds:
+        """The fast paths' thresholds from the hover noise measured so far (derived once per new
+        measurement: the hover's sums do not change during the landing)."""
+        n = self.td_noise.n_acc + self.td_noise.n_imp
+        if self.td_fast is None or n != self._td_fast_n:
+            self.td_fast, self._td_fast_n = td.fast_thresholds(self.cfg.touchdown, self.td_noise), n
+            f = self.td_fast
+            log.info("touchdown fast paths: hard impact %.2f m/s^2 (hover accel sigma %.3f m/s^2, "
+                     "mean %.3f, k %.2f), impulse %.3f m/s (hover sigma %.4f m/s, rho %.2f, k %.2f)",
+                     f.hard_impact_m_s2, f.acc_sigma_m_s2, f.acc_mean_m_s2, f.k_acc, f.impulse_dv_m_s,
+                     f.imp_sigma_m_s, f.imp_rho, f.k_imp)
+        return self.td_fast
 
     def max_contact_wait_s(self) -> float:
         """Longest possible wait for contact after the planned touchdown (slowest sink)."""

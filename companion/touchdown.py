@@ -71,6 +71,29 @@ more per second; with w = 6 rad/s and v = 0.1 m/s: 0.12 at once, 0.2 after 0.03 
 ``confirm_s`` spans 3 IMU samples at 50 Hz (0.06 s). :func:`worst_case_delay_s` evaluates it (the
 slow path bounds the fast one, which needs no push and no confirmation).
 
+Fast-path thresholds from the vehicle's own noise (:func:`fast_thresholds`). The fast paths are
+armed inside the +-``fast_height_m`` band around the *configured* touchdown height; a gear height or
+range offset wrong by more puts that band in the air (PX4 SIH, default config: 12 cm up), and then
+only the noise stands between the fast paths and a cut in the air. So during the settle hover
+(held, engaged: the vehicle at rest, every cue is noise) the core measures (:class:`NoiseStats`)
+the IMU's vertical acceleration's noise from consecutive samples' differences (``sigma^2 =
+mean(d^2) / 2`` for white noise; the hover loop's own slower motion cancels in ``d``), its mean (an IMU bias adds to (f) directly), and the velocity impulse of (e):
+its rms and the correlation of two consecutive position samples' impulses (``rho``). Each fast path
+may fire by noise alone at most ``false_alarm_per_landing`` per landing while the band is crossed at
+the slowest held sink: ``N = rate x 2 fast_height_m / min_sink_m_s`` samples (measured rate), so
+per sample ``p = false_alarm_per_landing / N``. (f) fires on one sample: ``k = Q^-1(p)``, threshold
+``max(hard_impact_m_s2, max(0, mean) + k sigma)``. (e) needs two consecutive samples; for
+independent samples (white velocity noise: our SITL, rho ~0.04) that squares ``p``, for a smoothed
+EKF velocity (SIH: rho ~0.9) it does not: ``k`` solves the bivariate normal tail
+``P(r0 >= k sigma, r1 >= k sigma; rho) = p``, threshold ``max(impulse_dv_m_s, k sigma)``; above
+``min_sink_m_s`` (a stop from the slowest held sink would not show above the noise) (e) is off.
+Measured (settle hover, 2.5 s): our lockstep SITL: acceleration sigma 0.14-0.15 m/s^2, impulse
+0.029 m/s with rho 0.04 -> 2.5 m/s^2 and 0.08 m/s, today's values, unchanged; PX4 SIH: 0.97-1.09
+m/s^2 and 0.026-0.030 m/s with rho 0.88-0.91 -> (f) at ~4 m/s^2, (e) off (it needs ~0.11 m/s).
+With fewer than ``noise_min_samples`` of a cue the configured thresholds stand. Raising or
+disabling a fast path does not lengthen the worst-case delay below: that bound is the slow path's
+((a)-(b), (g), (c)); it only gives up the fast cut (6-21 ms after contact on a stiff gear).
+
 No contact: from the moment the planned touchdown is reached, the vehicle keeps sinking at
 ``v_sink >= min_sink_m_s``; the ground is at most ``height_uncertainty_m`` below the expected
 touchdown (gear height, rangefinder offset, slope plane), so contact must come within
@@ -81,7 +104,8 @@ mission stops and hands the vehicle to PX4 instead of cutting the thrust in the 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from statistics import NormalDist
 
 from companion.errors import ConfigError
 
@@ -116,6 +140,8 @@ class TouchdownConfig:
     hard_impact_m_s2: float = 2.5          # m/s^2, fast path (f): IMU acceleration beyond what the thrust explains (~0.25 g)
     deep_push: float = 0.3                 # -, (g): mean felt thrust this far below hover (fraction) ...
     support_window_s: float = 0.2          # s, (g): ... and the mean IMU vertical acceleration over this window
+    false_alarm_per_landing: float = 1.0e-3  # -, chance that noise alone fires fast path (e) or (f) in one landing (sets k sigma)
+    noise_min_samples: int = 50            # -, settle-hover samples of a cue (IMU / position) needed to use its measured noise
 
     def __post_init__(self) -> None:
         def rng(name: str, lo: float, hi: float) -> None:
@@ -144,6 +170,9 @@ class TouchdownConfig:
         rng("hard_impact_m_s2", 0.0, 100.0)
         rng("deep_push", 0.05, 0.9)
         rng("support_window_s", 0.02, 2.0)
+        rng("false_alarm_per_landing", 0.0, 0.5)
+        if not (isinstance(self.noise_min_samples, int) and 2 <= self.noise_min_samples <= 100000):
+            raise ConfigError(f"touchdown.noise_min_samples = {self.noise_min_samples!r}: an integer in [2, 100000]")
         if self.impulse_dv_m_s > self.min_sink_m_s:
             raise ConfigError(f"touchdown.impulse_dv_m_s = {self.impulse_dv_m_s!r} must be <= "
                               f"touchdown.min_sink_m_s = {self.min_sink_m_s!r} (a stop from the slowest "
@@ -199,6 +228,121 @@ def no_contact_bound_s(cfg: TouchdownConfig, v_sink_m_s: float, mass_kg: float) 
 
 
 @dataclass(frozen=True, slots=True)
+class NoiseStats:
+    """Running sums of the fast paths' cues in the settle hover (see the module doc)."""
+
+    n_acc: int = 0
+    acc_sum: float = 0.0          # m/s^2, raw IMU vertical acceleration
+    acc_diff_sq: float = 0.0      # (m/s^2)^2, squared differences of consecutive samples
+    acc_last: float = math.nan    # m/s^2, the previous sample
+    acc_t0_s: float = math.nan
+    acc_t1_s: float = math.nan
+    n_imp: int = 0
+    imp_sq: float = 0.0           # (m/s)^2, impulse r0^2
+    imp_prod: float = 0.0         # (m/s)^2, r0 r1 (this and the previous position sample)
+    imp_t0_s: float = math.nan
+    imp_t1_s: float = math.nan
+
+
+def add_acc(s: NoiseStats, t_s: float, acc_up_m_s2: float) -> NoiseStats:
+    """One IMU sample of the hover's vertical acceleration."""
+    if not (math.isfinite(acc_up_m_s2) and math.isfinite(t_s)):
+        return s
+    if not math.isfinite(s.acc_last):
+        return replace(s, acc_last=acc_up_m_s2, acc_t0_s=t_s, acc_t1_s=t_s)
+    d = acc_up_m_s2 - s.acc_last
+    return replace(s, n_acc=s.n_acc + 1, acc_sum=s.acc_sum + acc_up_m_s2, acc_diff_sq=s.acc_diff_sq + d * d,
+                   acc_last=acc_up_m_s2, acc_t1_s=t_s)
+
+
+def add_impulse(s: NoiseStats, t_s: float, r0_m_s: float, r1_m_s: float) -> NoiseStats:
+    """One position sample's velocity impulse ``r0`` and the previous sample's ``r1``."""
+    if not (math.isfinite(r0_m_s) and math.isfinite(r1_m_s) and math.isfinite(t_s)):
+        return s
+    return replace(s, n_imp=s.n_imp + 1, imp_sq=s.imp_sq + r0_m_s * r0_m_s, imp_prod=s.imp_prod + r0_m_s * r1_m_s,
+                   imp_t0_s=s.imp_t0_s if math.isfinite(s.imp_t0_s) else t_s, imp_t1_s=t_s)
+
+
+@dataclass(frozen=True, slots=True)
+class FastThresholds:
+    """The fast paths' thresholds in force (inf: that path is off) and the noise they come from."""
+
+    hard_impact_m_s2: float
+    impulse_dv_m_s: float
+    acc_sigma_m_s2: float = math.nan
+    acc_mean_m_s2: float = math.nan
+    k_acc: float = math.nan
+    imp_sigma_m_s: float = math.nan
+    imp_rho: float = math.nan
+    k_imp: float = math.nan
+
+    def diag(self) -> dict[str, float]:
+        return {"td_hard_impact_m_s2": self.hard_impact_m_s2, "td_impulse_dv_m_s": self.impulse_dv_m_s,
+                "td_noise_acc_m_s2": self.acc_sigma_m_s2, "td_noise_acc_mean_m_s2": self.acc_mean_m_s2,
+                "td_noise_k_acc": self.k_acc, "td_noise_impulse_m_s": self.imp_sigma_m_s,
+                "td_noise_impulse_rho": self.imp_rho, "td_noise_k_impulse": self.k_imp}
+
+
+def _q(z: float) -> float:
+    """Standard normal upper tail."""
+    return 0.5 * math.erfc(z / math.sqrt(2.0))
+
+
+def pair_tail(k: float, rho: float) -> float:
+    """``P(X >= k, Y >= k)`` for standard normals of correlation ``rho`` in [0, 1) (Simpson over X)."""
+    if rho <= 0.0:
+        return _q(k) ** 2
+    s = math.sqrt(1.0 - rho * rho)
+    n, span = 400, 10.0
+    h = span / n
+    tot = 0.0
+    for i in range(n + 1):
+        x = k + i * h
+        f = math.exp(-0.5 * x * x) / math.sqrt(2.0 * math.pi) * _q((k - rho * x) / s)
+        tot += f * (1 if i in (0, n) else 4 if i % 2 else 2)
+    return tot * h / 3.0
+
+
+def pair_k(p: float, rho: float) -> float:
+    """``k`` with :func:`pair_tail` ``(k, rho) = p`` (bisection; the tail falls with k)."""
+    lo, hi = -2.0, 12.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if pair_tail(mid, rho) > p:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def _rate_hz(n: int, t0: float, t1: float) -> float:
+    return (n - 1) / (t1 - t0) if n > 1 and t1 > t0 else math.nan
+
+
+def fast_thresholds(cfg: TouchdownConfig, s: NoiseStats) -> FastThresholds:
+    """Thresholds of the fast paths (e), (f) from the settle hover's noise (module doc); the
+    configured ones where a cue has fewer than ``noise_min_samples`` samples."""
+    band_s = 2.0 * cfg.fast_height_m / cfg.min_sink_m_s
+    hard, imp = cfg.hard_impact_m_s2, cfg.impulse_dv_m_s
+    sa = mean = ka = si = rho = ki = math.nan
+    rate = _rate_hz(s.n_acc, s.acc_t0_s, s.acc_t1_s)
+    if s.n_acc >= cfg.noise_min_samples and math.isfinite(rate):
+        sa, mean = math.sqrt(0.5 * s.acc_diff_sq / s.n_acc), s.acc_sum / s.n_acc
+        p = cfg.false_alarm_per_landing / max(1.0, rate * band_s)
+        ka = NormalDist().inv_cdf(1.0 - p)
+        hard = max(hard, max(0.0, mean) + ka * sa)
+    rate = _rate_hz(s.n_imp, s.imp_t0_s, s.imp_t1_s)
+    if s.n_imp >= cfg.noise_min_samples and math.isfinite(rate) and s.imp_sq > 0.0:
+        si = math.sqrt(s.imp_sq / s.n_imp)
+        rho = min(0.999, max(0.0, s.imp_prod / s.imp_sq))
+        ki = pair_k(cfg.false_alarm_per_landing / max(1.0, rate * band_s), rho)
+        imp = max(imp, ki * si)
+        if imp > cfg.min_sink_m_s:
+            imp = math.inf
+    return FastThresholds(hard, imp, sa, mean, ka, si, rho, ki)
+
+
+@dataclass(frozen=True, slots=True)
 class TouchdownInput:
     """One tick's evidence (NaN / None = not available)."""
 
@@ -251,8 +395,12 @@ class TouchdownDecision:
 _REASON_CODE = {"": 0, "signature": 1, "landed_state": 2, "leg_switch": 3, "impulse": 4, "hard_impact": 5, "held": 6}
 
 
-def step(cfg: TouchdownConfig, state: TouchdownState, x: TouchdownInput) -> TouchdownDecision:
-    """Advance the detector by one tick; contact latches once declared."""
+def step(cfg: TouchdownConfig, state: TouchdownState, x: TouchdownInput,
+         fast: FastThresholds | None = None) -> TouchdownDecision:
+    """Advance the detector by one tick; contact latches once declared. ``fast``: the fast paths'
+    thresholds from the measured noise (:func:`fast_thresholds`; None: the configured ones)."""
+    hard_thr = cfg.hard_impact_m_s2 if fast is None else fast.hard_impact_m_s2
+    imp_thr = cfg.impulse_dv_m_s if fast is None else fast.impulse_dv_m_s
     vz, rr, acc = x.vz_up_m_s, x.range_rate_m_s, x.acc_up_m_s2
     stopped = (math.isfinite(vz) and abs(vz) <= cfg.still_speed_m_s
                and (not math.isfinite(rr) or abs(rr) <= cfg.range_rate_max_m_s))
@@ -266,9 +414,9 @@ def step(cfg: TouchdownConfig, state: TouchdownState, x: TouchdownInput) -> Touc
               if math.isfinite(felt) and math.isfinite(acc) else math.nan)
     impact = math.isfinite(excess) and excess >= cfg.a_impact_m_s2
     near_td = math.isfinite(x.above_td_m) and abs(x.above_td_m) <= cfg.fast_height_m
-    hard = near_td and impact and excess >= cfg.hard_impact_m_s2
-    impulse = (near_td and math.isfinite(x.impulse_m_s) and x.impulse_m_s >= cfg.impulse_dv_m_s
-               and math.isfinite(x.impulse_prev_m_s) and x.impulse_prev_m_s >= cfg.impulse_dv_m_s)
+    hard = near_td and impact and excess >= hard_thr
+    impulse = (near_td and math.isfinite(x.impulse_m_s) and x.impulse_m_s >= imp_thr
+               and math.isfinite(x.impulse_prev_m_s) and x.impulse_prev_m_s >= imp_thr)
     # (g): a deep push the vehicle does not follow on average, with one of the two speeds at rest
     at_rest = ((math.isfinite(vz) and abs(vz) <= cfg.still_speed_m_s)
                or (math.isfinite(rr) and abs(rr) <= cfg.range_rate_max_m_s))
