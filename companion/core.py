@@ -487,11 +487,11 @@ class FlightCore:
                 self.sink_bound_s = td.no_contact_bound_s(tcfg, self.sink_m_s,
                                                           self.cfg.controller.vehicle.mass_kg)
                 self.sink_by_timeout = by_timeout
+        fast = self._fast_thresholds()   # derived on the landing's first tick, well before touchdown
         armed = self.sink_start_s is not None or t_s >= self.tf_s or above <= tcfg.arm_height_m
         if not armed:
             return None
         x = self._touchdown_input(est, t_s)
-        fast = self._fast_thresholds()
         dec = td.step(tcfg, self.td_state, x, fast)
         self.td_state = dec.state
         sink = self.sink_start_s is not None

@@ -54,11 +54,14 @@ lag: the vehicle still feels the earlier, higher thrust).
 (g) held: the mean felt thrust at least ``deep_push`` (0.3) below hover and the IMU's vertical
     acceleration averaged over ``support_window_s`` above ``-a_deep_support = -(deep_push -
     hover_uncertainty) g / 2`` (-1.2 m/s^2), with the EKF vertical speed or the range rate at rest,
-    held for ``confirm_s``. For an IMU far noisier than (a) assumes (vibration; PX4 SIH on the
+    held for ``confirm_s``, the push itself held for the whole ``support_window_s`` first (else the
+    mean still holds the flare's upward acceleration: PX4 SIH, default config, cut 0.2 s in the
+    air at 1.3 m/s). For an IMU far noisier than (a) assumes (vibration; PX4 SIH on the
     ground: +-1-2 m/s^2 per sample) and an EKF velocity that wanders by ~0.1 m/s: in the air that
     push accelerates down at >= 2.5 m/s^2 on average; 10 samples of 1 m/s^2 noise average to
     0.3 m/s^2, so the threshold is ~4 sigma from both sides. It is reached once the sink hold has
-    pushed the thrust that far below hover: ``t_push`` grows by ~0.1 s over (a).
+    pushed the thrust that far below hover and kept it there for ``support_window_s``: ``t_push``
+    grows by ~0.1 s + ``support_window_s`` over (a).
 
 Worst-case detection delay after first contact, sinking at ``v <= max_sink_m_s``:
 ``t_stop + t_push + confirm_s``. ``t_stop`` = the gear stopping the vehicle, ~4/omega critically
@@ -289,24 +292,27 @@ def _q(z: float) -> float:
 
 
 def pair_tail(k: float, rho: float) -> float:
-    """``P(X >= k, Y >= k)`` for standard normals of correlation ``rho`` in [0, 1) (Simpson over X)."""
+    """``P(X >= k, Y >= k)`` for standard normals of correlation ``rho`` in [0, 0.99]: Simpson over
+    ``X`` in [k, k + 4] (beyond, the density is < e^-8 of its value at k for k >= 0)."""
     if rho <= 0.0:
         return _q(k) ** 2
     s = math.sqrt(1.0 - rho * rho)
-    n, span = 400, 10.0
+    n, span = 80, 4.0
     h = span / n
     tot = 0.0
     for i in range(n + 1):
         x = k + i * h
-        f = math.exp(-0.5 * x * x) / math.sqrt(2.0 * math.pi) * _q((k - rho * x) / s)
+        f = math.exp(-0.5 * x * x) * _q((k - rho * x) / s)
         tot += f * (1 if i in (0, n) else 4 if i % 2 else 2)
-    return tot * h / 3.0
+    return tot * h / 3.0 / math.sqrt(2.0 * math.pi)
 
 
 def pair_k(p: float, rho: float) -> float:
-    """``k`` with :func:`pair_tail` ``(k, rho) = p`` (bisection; the tail falls with k)."""
-    lo, hi = -2.0, 12.0
-    for _ in range(60):
+    """``k`` with :func:`pair_tail` ``(k, rho) = p``: bisection between the independent
+    (``Q(k)^2 = p``) and the identical (``Q(k) = p``) cases; ~1e-4 in k (cheap: once per landing)."""
+    inv = NormalDist().inv_cdf
+    lo, hi = inv(1.0 - math.sqrt(p)) - 1e-6, inv(1.0 - p) + 1e-6
+    for _ in range(15):
         mid = 0.5 * (lo + hi)
         if pair_tail(mid, rho) > p:
             lo = mid
@@ -334,7 +340,7 @@ def fast_thresholds(cfg: TouchdownConfig, s: NoiseStats) -> FastThresholds:
     rate = _rate_hz(s.n_imp, s.imp_t0_s, s.imp_t1_s)
     if s.n_imp >= cfg.noise_min_samples and math.isfinite(rate) and s.imp_sq > 0.0:
         si = math.sqrt(s.imp_sq / s.n_imp)
-        rho = min(0.999, max(0.0, s.imp_prod / s.imp_sq))
+        rho = min(0.99, max(0.0, s.imp_prod / s.imp_sq))
         ki = pair_k(cfg.false_alarm_per_landing / max(1.0, rate * band_s), rho)
         imp = max(imp, ki * si)
         if imp > cfg.min_sink_m_s:
@@ -368,6 +374,7 @@ class TouchdownState:
     impact_s: float = math.nan    # last impact seen
     contact: bool = False
     reason: str = ""
+    push_since_s: float = math.nan  # (g): the felt thrust deep_push below hover without a break since
 
 
 @dataclass(frozen=True, slots=True)
@@ -387,7 +394,7 @@ class TouchdownDecision:
                 "td_impact": float(self.impact), "td_impact_s": s.impact_s,
                 "td_impulse": float(self.impulse),
                 "td_supported": float(self.supported), "td_contact": float(s.contact),
-                "td_since_s": s.since_s,
+                "td_since_s": s.since_s, "td_push_since_s": s.push_since_s,
                 "td_reason": float(_REASON_CODE.get(s.reason, 0))}
 
 
@@ -420,7 +427,11 @@ def step(cfg: TouchdownConfig, state: TouchdownState, x: TouchdownInput,
     # (g): a deep push the vehicle does not follow on average, with one of the two speeds at rest
     at_rest = ((math.isfinite(vz) and abs(vz) <= cfg.still_speed_m_s)
                or (math.isfinite(rr) and abs(rr) <= cfg.range_rate_max_m_s))
-    held = (math.isfinite(felt) and felt <= 1.0 - cfg.deep_push and math.isfinite(x.acc_up_mean_m_s2)
+    # ... pushed that deep for the whole acceleration window: a mean that still holds the flare's
+    # upward acceleration from before the push is no evidence (PX4 SIH: cut 0.2 s in the air)
+    deep = math.isfinite(felt) and felt <= 1.0 - cfg.deep_push
+    push_since = (state.push_since_s if math.isfinite(state.push_since_s) else x.t_s) if deep else math.nan
+    held = (deep and x.t_s - push_since >= cfg.support_window_s - 1e-9 and math.isfinite(x.acc_up_mean_m_s2)
             and x.acc_up_mean_m_s2 >= -cfg.a_deep_support_m_s2 and at_rest)
     if state.contact:
         return TouchdownDecision(state, stopped, pushed, supported, impact, impulse)
@@ -448,5 +459,5 @@ def step(cfg: TouchdownConfig, state: TouchdownState, x: TouchdownInput,
             reason = "signature"
     else:
         since = math.nan
-    return TouchdownDecision(TouchdownState(since, impact_s, bool(reason), reason),
+    return TouchdownDecision(TouchdownState(since, impact_s, bool(reason), reason, push_since),
                              stopped, pushed, supported, impact, impulse)

@@ -263,3 +263,95 @@ def test_held_by_the_ground_under_a_deep_push_despite_a_noisy_imu_and_a_wanderin
 @pytest.mark.parametrize("seed", range(10))
 def test_a_deep_push_in_the_air_is_never_held(seed):
     assert _run(_deep_push(seed, on_ground=False), 250) is None
+
+
+def _hover_noise(seed: int, acc_sigma: float, imp_sigma: float, imp_rho: float, acc_motion: float = 0.0,
+                 imu_hz: float = 50.0, pos_hz: float = 100.0, hover_s: float = 2.5) -> td.NoiseStats:
+    """A settle hover's cues as the core feeds them: white IMU noise (plus a slow 0.5 Hz motion of
+    amplitude ``acc_motion``, the hover loop's own) and an AR(1) velocity impulse of correlation
+    ``imp_rho`` between consecutive position samples."""
+    rng = np.random.default_rng(seed)
+    s = td.NoiseStats()
+    for i in range(int(hover_s * imu_hz)):
+        t = i / imu_hz
+        s = td.add_acc(s, t, acc_motion * math.sin(math.pi * t) + acc_sigma * rng.standard_normal())
+    prev = imp_sigma * rng.standard_normal()
+    for i in range(int(hover_s * pos_hz)):
+        r = imp_rho * prev + math.sqrt(1 - imp_rho ** 2) * imp_sigma * rng.standard_normal()
+        s = td.add_impulse(s, i / pos_hz, r, prev)
+        prev = r
+    return s
+
+
+def test_pair_tail_is_the_bivariate_normal_tail():
+    q = 0.5 * math.erfc(2.5 / math.sqrt(2))
+    assert td.pair_tail(2.5, 0.0) == pytest.approx(q * q)
+    assert td.pair_tail(2.5, 0.5) > td.pair_tail(2.5, 0.1) > q * q       # correlation: less confirmation
+    assert 0.75 * q < td.pair_tail(2.5, 0.99) < q                        # ~one sample, twice
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal(400_000)
+    y = 0.8 * x + 0.6 * rng.standard_normal(400_000)
+    assert td.pair_tail(1.5, 0.8) == pytest.approx(np.mean((x >= 1.5) & (y >= 1.5)), rel=0.03)
+    for p, rho in ((1e-4, 0.0), (5e-5, 0.9)):
+        assert td.pair_tail(td.pair_k(p, rho), rho) == pytest.approx(p, rel=2e-3)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_quiet_hover_keeps_the_configured_fast_thresholds(seed):
+    # our lockstep SITL's noise (measured: 0.07-0.13 m/s^2, impulse 0.027-0.032 m/s, rho <= 0.15)
+    f = td.fast_thresholds(CFG, _hover_noise(seed, 0.1, 0.028, 0.0, acc_motion=0.5))
+    assert f.hard_impact_m_s2 == CFG.hard_impact_m_s2 and f.impulse_dv_m_s == CFG.impulse_dv_m_s
+    assert f.acc_sigma_m_s2 == pytest.approx(0.1, rel=0.2)     # the slow motion is not noise
+    assert f.imp_sigma_m_s == pytest.approx(0.028, rel=0.15) and f.imp_rho < 0.2
+    # k: one sample in p = 1e-3 / (50 Hz x 0.4 s) for (f); two independent ones for (e)
+    assert f.k_acc == pytest.approx(3.89, abs=0.01)
+    assert f.k_imp == pytest.approx(td.pair_k(1e-3 / (100 * 0.4), f.imp_rho), rel=1e-6) and f.k_imp < 2.9
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_sih_like_hover_raises_hard_impact_and_turns_the_impulse_path_off(seed):
+    # PX4 SIH (measured in the settle hover: IMU ~1 m/s^2, impulse ~0.03 m/s with rho ~0.9)
+    f = td.fast_thresholds(CFG, _hover_noise(seed, 1.0, 0.03, 0.9))
+    assert f.k_acc == pytest.approx(3.89, abs=0.01)
+    assert f.hard_impact_m_s2 == pytest.approx(f.k_acc * f.acc_sigma_m_s2 + max(0.0, f.acc_mean_m_s2), rel=1e-9)
+    assert 3.3 < f.hard_impact_m_s2 < 4.6
+    assert f.imp_rho == pytest.approx(0.9, abs=0.05)
+    assert f.k_imp * f.imp_sigma_m_s > CFG.min_sink_m_s and f.impulse_dv_m_s == math.inf
+    # the diag carries every figure, inf for a path that is off
+    d = f.diag()
+    assert d["td_impulse_dv_m_s"] == math.inf and d["td_noise_impulse_rho"] == f.imp_rho
+
+
+def test_fast_thresholds_need_enough_hover_samples():
+    short = _hover_noise(0, 1.0, 0.03, 0.9, hover_s=0.5)        # 24 IMU, 50 position samples < 50 + 1
+    f = td.fast_thresholds(CFG, td.NoiseStats())
+    assert (f.hard_impact_m_s2, f.impulse_dv_m_s) == (CFG.hard_impact_m_s2, CFG.impulse_dv_m_s)
+    assert math.isnan(f.acc_sigma_m_s2) and math.isnan(f.imp_rho)
+    g = td.fast_thresholds(CFG, short)
+    assert g.hard_impact_m_s2 == CFG.hard_impact_m_s2 and math.isnan(g.k_acc)
+    # non-finite samples are skipped, not counted
+    s = td.add_impulse(td.add_acc(td.NoiseStats(), 0.0, math.nan), 0.0, math.nan, 0.01)
+    assert s == td.NoiseStats()
+
+
+def test_raised_fast_thresholds_gate_the_fast_paths_only():
+    base = dict(t_s=0.0, vz_up_m_s=-0.07, range_rate_m_s=math.nan, acc_up_m_s2=3.3, thrust_ratio=1.27,
+                thrust_felt_ratio=1.02, above_td_m=0.005)
+    noisy = td.FastThresholds(hard_impact_m_s2=3.9, impulse_dv_m_s=math.inf)
+    d = td.step(CFG, td.TouchdownState(), td.TouchdownInput(**base), noisy)
+    assert not d.state.contact and d.impact            # still an impact for the slow path
+    hit = td.step(CFG, td.TouchdownState(), td.TouchdownInput(**{**base, "acc_up_m_s2": 4.2}), noisy)
+    assert hit.state.reason == "hard_impact"
+    imp = dict(base, acc_up_m_s2=0.0, thrust_ratio=1.0, thrust_felt_ratio=1.0, impulse_m_s=0.3, impulse_prev_m_s=0.3)
+    assert td.step(CFG, td.TouchdownState(), td.TouchdownInput(**imp)).state.reason == "impulse"
+    assert not td.step(CFG, td.TouchdownState(), td.TouchdownInput(**imp), noisy).state.contact
+    # the slow evidence is untouched: PX4's landed state still decides at once
+    ls = td.step(CFG, td.TouchdownState(), td.TouchdownInput(**{**imp, "landed_state": 1}), noisy)
+    assert ls.state.reason == "landed_state"
+
+
+def test_noise_config_keys_validated():
+    with pytest.raises(ConfigError, match=r"touchdown\.false_alarm_per_landing"):
+        load_config(None, {"touchdown.false_alarm_per_landing": 0.0})
+    with pytest.raises(ConfigError, match=r"touchdown\.noise_min_samples"):
+        load_config(None, {"touchdown.noise_min_samples": 1})
