@@ -90,12 +90,13 @@ independent samples (white velocity noise: our SITL, rho ~0.04) that squares ``p
 EKF velocity (SIH: rho ~0.9) it does not: ``k`` solves the bivariate normal tail
 ``P(r0 >= k sigma, r1 >= k sigma; rho) = p``, threshold ``max(impulse_dv_m_s, k sigma)``; above
 ``min_sink_m_s`` (a stop from the slowest held sink would not show above the noise) (e) is off.
-Measured (settle hover, 2.5 s): our lockstep SITL: acceleration sigma 0.14-0.15 m/s^2, impulse
-0.029 m/s with rho 0.04 -> 2.5 m/s^2 and 0.08 m/s, today's values, unchanged; PX4 SIH: 0.97-1.09
-m/s^2 and 0.026-0.030 m/s with rho 0.88-0.91 -> (f) at ~4 m/s^2, (e) off (it needs ~0.11 m/s).
+Measured (settle hover, 2.5 s): our lockstep SITL: acceleration sigma 0.07-0.13 m/s^2, impulse
+0.027-0.032 m/s with rho <= 0.15 -> 2.5 m/s^2 and 0.08-0.09 m/s (30 demo runs); PX4 SIH: 0.92-1.05
+m/s^2 and 0.026-0.033 m/s with rho 0.88-0.91 -> (f) at 3.6-4.1 m/s^2, (e) off (needs 0.10-0.12 m/s;
+0.099 m/s, just on, in 1 of 5 flights replayed).
 With fewer than ``noise_min_samples`` of a cue the configured thresholds stand. Raising or
 disabling a fast path does not lengthen the worst-case delay below: that bound is the slow path's
-((a)-(b), (g), (c)); it only gives up the fast cut (6-21 ms after contact on a stiff gear).
+((a)-(b)); it only gives up the fast cut (6-21 ms after contact on a stiff gear).
 
 No contact: from the moment the planned touchdown is reached, the vehicle keeps sinking at
 ``v_sink >= min_sink_m_s``; the ground is at most ``height_uncertainty_m`` below the expected

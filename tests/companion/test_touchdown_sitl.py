@@ -15,7 +15,8 @@ import pytest
 from companion.config import load_config
 from harness.lockstep import DemoOptions, LockstepRun, build_sim
 
-TD_KEYS = ("td_stopped", "td_pushed", "td_supported", "td_contact", "td_reason", "td_sink_hold")
+TD_KEYS = ("td_stopped", "td_pushed", "td_supported", "td_contact", "td_reason", "td_sink_hold",
+           "td_hard_impact_m_s2", "td_impulse_dv_m_s", "td_noise_acc_m_s2", "td_noise_impulse_rho")
 
 
 class ListRecorder:
@@ -93,6 +94,11 @@ def test_no_thrust_cut_before_contact_and_a_slow_touchdown(case):
     assert diags and all(k in diags[-1] for k in TD_KEYS)
     assert any(f["td_contact"] == 1.0 for f in diags)
     assert run.mission.core.td_state.contact
+    # the fast paths' thresholds, from this SITL's hover noise: the configured ones (the SITL's
+    # IMU and velocity noise are white and small); the noise they come from is measured
+    fast = diags[-1]
+    assert fast["td_hard_impact_m_s2"] == run.cfg.touchdown.hard_impact_m_s2
+    assert 0.02 < fast["td_noise_acc_m_s2"] < 0.3 and fast["td_noise_impulse_rho"] < 0.3
     # contact sensed within the derived worst-case delay of the real first contact
     from companion.touchdown import worst_case_delay_s
     delay = worst_case_delay_s(run.cfg.touchdown, run.cfg.controller.vehicle.mass_kg)
