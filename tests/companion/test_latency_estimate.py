@@ -87,6 +87,8 @@ def test_fit_rejects_bad_input():
 def test_latency_config_names_the_bad_key():
     with pytest.raises(ConfigError, match="latency.window_s"):
         LatencyConfig(window_s=0.0)
+    with pytest.raises(ConfigError, match="latency.search_update_s"):
+        LatencyConfig(search_update_s=0.0)
     with pytest.raises(ConfigError, match="latency.max_delay_s"):
         LatencyConfig(min_window_s=0.5, max_delay_s=0.3)
     with pytest.raises(ConfigError, match="latency.enabled"):
@@ -112,7 +114,9 @@ def test_tracker_fits_every_update_and_rejects_a_vehicle_at_rest():
     rest = LatencyTracker(cfg, DT, TAU)
     for _ in range(n):
         rest.push((0.0, 0.0), (rng.normal(0, 1e-3), rng.normal(0, 1e-3)))
-    assert rest.fits > 0 and rest.accepted == 0 and rest.estimate_s is None
+    assert rest.accepted == 0 and rest.estimate_s is None
+    # until a fit is accepted it searches every search_update_s
+    assert rest.fits == 1 + (n - first) // int(round(cfg.search_update_s / DT))
     # a gap restarts the window
     tr.reset()
     assert all(tr.push(tuple(cmd[k]), tuple(meas[k])) is None for k in range(first - 1))
