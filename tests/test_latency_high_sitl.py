@@ -2,7 +2,9 @@
 envelope's corner, issue 17) meets the campaign's success bounds: the online delay fit sees the
 round trip within ``latency.search_update_s`` of a hover that oscillates under the configured 10 ms,
 hands it to the delay lines and the predictor, and the landing flies with it. Lockstep SITL,
-nominal vehicle, 10° slope (the demo's)."""
+nominal vehicle, 10° slope (the demo's), 2.5 m/s wind with 0.7 m/s gusts. Before the first fit came after
+0.32 s (was 1 s) this landing aborted in the settle hover (pitch 15.1°, ``predicted touchdown error
+too large``), as 34 % of the default campaign's runs at 30-40 ms up and 10-20 ms down did."""
 
 from __future__ import annotations
 
@@ -20,10 +22,11 @@ pytestmark = pytest.mark.slow
 def test_landing_at_40_ms_up_and_20_ms_down_meets_the_success_bounds():
     cfg = load_config(None, {})
     res = asyncio.run(asyncio.wait_for(
-        run_lockstep(cfg, DemoOptions(latency_ms=40.0, telemetry_latency_ms=20.0, max_sim_s=30.0)), timeout=240))
+        run_lockstep(cfg, DemoOptions(latency_ms=40.0, telemetry_latency_ms=20.0, wind_m_s=2.5, gust_m_s=0.7,
+                                 max_sim_s=30.0)), timeout=240))
     m = res.metrics
     v = evaluate_success(res.truth, m.get("tf_s"))
-    print(f"\n40 + 20 ms: attitude {m['touchdown_attitude_error_rad'] * 1e3:.1f} mrad, normal "
+    print(f"\n40 + 20 ms, wind: attitude {m['touchdown_attitude_error_rad'] * 1e3:.1f} mrad, normal "
           f"{m['normal_speed_mps']:.3f} m/s, latency estimate {m['latency_estimate_ms']:.1f} ms, flown with "
           f"{m['latency_used_ms']:.1f} ms, failures {v.codes!r}")
     assert m["mission_ok"], m["mission_reason"]

@@ -62,11 +62,12 @@ class LatencyConfig:
 
     enabled: bool = True                       # fit in flight and hand the estimate to the controller at the plan
     window_s: float = 2.0                      # s, samples one fit uses at most (rate setpoint and ATTITUDE rates, per tick)
-    min_window_s: float = 0.4                  # s, the first fit once this much is in (the settle hover is 2 s,
-                                               # the plan is requested mission.plan_lead_s before its end). 0.4: with the
-                                               # configured 10 ms and 40-60 ms of round trip on the lockstep SITL the hover
-                                               # oscillates at ~3 Hz from OFFBOARD on and reaches the 15 deg tracking limit
-                                               # 0.5-0.6 s later (campaign run 1:36, 34 + 16 ms); was 1.0
+    min_window_s: float = 0.32                 # s, the first fit once this much is in (the settle hover is 2 s,
+                                               # the plan is requested mission.plan_lead_s before its end). 0.32 (just above
+                                               # 2 max_delay_s): with the configured 10 ms and 40-60 ms of round trip on the
+                                               # lockstep SITL the hover oscillates at ~3 Hz from OFFBOARD on and reaches the
+                                               # 15 deg or 0.25 m tracking limit 0.6-0.7 s later (campaign runs 1:36, 1:56;
+                                               # first fits after 0.4 s still lost 1:49, 1:56, 1:159); was 1.0
     update_s: float = 0.5                      # s, time between fits once one has been accepted
     search_update_s: float = 0.1               # s, time between fits until the first is accepted: an oscillating loop
                                                # (a delay far above the configured one) is caught within this
