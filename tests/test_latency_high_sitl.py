@@ -1,9 +1,9 @@
 """A landing with 40 ms companion -> PX4 and 20 ms PX4 -> companion latency (the default campaign
 envelope's corner, issue 17) meets the campaign's success bounds: the online delay fit sees the
-round trip within ``latency.search_update_s`` of a hover that oscillates under the configured 10 ms,
-hands it to the delay lines and the predictor, and the landing flies with it. Lockstep SITL,
-nominal vehicle, 10° slope (the demo's), 2.5 m/s wind with 0.7 m/s gusts. Before the first fit came after
-0.32 s (was 1 s) this landing aborted in the settle hover (pitch 15.1°, ``predicted touchdown error
+round trip in a quick fit (``latency.quick_window_s`` after OFFBOARD) of the hover that oscillates
+under the configured 10 ms, hands it to the delay lines and the predictor, and the landing flies with it. Lockstep SITL,
+nominal vehicle, 10° slope (the demo's), 2.5 m/s wind with 0.7 m/s gusts. Before the quick fits (first fit
+after 1 s) this landing aborted in the settle hover (pitch 15.1°, ``predicted touchdown error
 too large``), as 34 % of the default campaign's runs at 30-40 ms up and 10-20 ms down did."""
 
 from __future__ import annotations

@@ -62,15 +62,19 @@ class LatencyConfig:
 
     enabled: bool = True                       # fit in flight and hand the estimate to the controller at the plan
     window_s: float = 2.0                      # s, samples one fit uses at most (rate setpoint and ATTITUDE rates, per tick)
-    min_window_s: float = 0.32                 # s, the first fit once this much is in (the settle hover is 2 s,
-                                               # the plan is requested mission.plan_lead_s before its end). 0.32 (just above
-                                               # 2 max_delay_s): with the configured 10 ms and 40-60 ms of round trip on the
-                                               # lockstep SITL the hover oscillates at ~3 Hz from OFFBOARD on and reaches the
-                                               # 15 deg or 0.25 m tracking limit 0.6-0.7 s later (campaign runs 1:36, 1:56;
-                                               # first fits after 0.4 s still lost 1:49, 1:56, 1:159); was 1.0
-    update_s: float = 0.5                      # s, time between fits once one has been accepted
-    search_update_s: float = 0.1               # s, time between fits until the first is accepted: an oscillating loop
-                                               # (a delay far above the configured one) is caught within this
+    min_window_s: float = 1.0                  # s, the first regular fit once this much is in (the settle hover is 2 s,
+                                               # the plan is requested mission.plan_lead_s before its end)
+    update_s: float = 0.5                      # s, time between regular fits
+    quick_window_s: float = 0.32               # s, until a fit is accepted, quick fits from this much on (>= 2 max_delay_s):
+                                               # with the configured 10 ms and 40-60 ms of round trip on the lockstep SITL
+                                               # the hover oscillates at ~3 Hz from OFFBOARD on and reaches the 15 deg or
+                                               # 0.25 m tracking limit 0.6-0.7 s later (campaign runs 1:36, 1:56), before
+                                               # the first regular fit; quick fits after 0.4 s still lost 1:49, 1:56, 1:159
+    search_update_s: float = 0.1               # s, time between quick fits (before the first regular one, until one is accepted)
+    quick_min_excitation_rad_s: float = 0.5    # rad/s, a quick fit is accepted only with this much rate command (rms about
+                                               # its mean): the oscillating loop it is for gave 1.3-2.2 rad/s at 0.4 s after
+                                               # OFFBOARD (runs 1:36, 1:49, 1:56), the quiet hover 0.16-0.34 (lockstep demo,
+                                               # seeds 0-9): quiet hovers then fly bit for bit as with regular fits only
     max_delay_s: float = 0.15                  # s, largest delay searched (link latency + PX4 rate-loop dead time)
     step_s: float = 0.0005                     # s, grid of the search (refined by a parabola)
     band_tau_s: float = 0.015                  # s, both signals low-passed by two first-order sections of this (~10 Hz):
@@ -92,7 +96,8 @@ class LatencyConfig:
         if not isinstance(self.enabled, bool):
             raise ConfigError(f"latency.enabled = {self.enabled!r}: expected true or false")
         for name, lo, hi in (("window_s", 0.2, 60.0), ("min_window_s", 0.2, 60.0), ("update_s", 0.01, 60.0),
-                             ("search_update_s", 0.01, 60.0), ("max_delay_s", 0.0, 1.0),
+                             ("search_update_s", 0.01, 60.0), ("quick_window_s", 0.2, 60.0),
+                             ("quick_min_excitation_rad_s", 0.0, 100.0), ("max_delay_s", 0.0, 1.0),
                              ("step_s", 1e-5, 0.01), ("band_tau_s", 0.0, 1.0), ("fit_offset_s", -0.1, 0.1), ("min_excitation_rad_s", 0.0, 10.0), ("min_r2", 0.0, 1.0),
                              ("deadband_s", 0.0, 1.0)):
             v = getattr(self, name)
@@ -101,6 +106,12 @@ class LatencyConfig:
         if self.min_window_s > self.window_s:
             raise ConfigError(f"latency.min_window_s = {self.min_window_s!r}: must not exceed "
                               f"latency.window_s ({self.window_s!r})")
+        if self.quick_window_s > self.min_window_s:
+            raise ConfigError(f"latency.quick_window_s = {self.quick_window_s!r}: must not exceed "
+                              f"latency.min_window_s ({self.min_window_s!r})")
+        if self.max_delay_s >= self.quick_window_s / 2:
+            raise ConfigError(f"latency.max_delay_s = {self.max_delay_s!r}: must be below half of "
+                              f"latency.quick_window_s ({self.quick_window_s!r})")
         if self.max_delay_s >= self.min_window_s / 2:
             raise ConfigError(f"latency.max_delay_s = {self.max_delay_s!r}: must be below half of "
                               f"latency.min_window_s ({self.min_window_s!r})")
@@ -283,8 +294,9 @@ class LatencyTracker:
     """Ring buffer of (rate setpoint, measured rate) per tick and the latest accepted fit.
 
     ``push`` every tick (cheap); once ``min_window_s`` of samples is in and from then every
-    ``search_update_s`` until a fit is accepted, every ``update_s`` after, it refits over the last
-    ``window_s`` (or all there is)
+    ``update_s`` it refits over the last ``window_s`` (or all there is); before that, from
+    ``quick_window_s`` on and until one is accepted, it makes quick fits every ``search_update_s``,
+    accepted only with ``quick_min_excitation_rad_s`` of excitation (an oscillating loop)
     (:func:`fit_dead_time`: 2.0 ms for a 2 s window of 2 axes at 250 Hz on the 2-core test machine
     under load, inside the tick that makes it). ``estimate_s`` is the
     latest accepted fit's delay (None before one), ``last_fit`` the latest fit, accepted or not.
@@ -302,7 +314,9 @@ class LatencyTracker:
         self._n = max(int(round(cfg.window_s / dt_s)), self._n_min)
         self._every = max(1, int(round(cfg.update_s / dt_s)))
         self._every_search = max(1, int(round(cfg.search_update_s / dt_s)))
-        self._next = self._n_min      # sample count of the next fit
+        self._n_quick = min(max(int(round(cfg.quick_window_s / dt_s)), int(cfg.max_delay_s / dt_s) + 14), self._n_min)
+        # a fit over fewer samples than a regular one's first (min_window_s) is a quick fit
+        self._m_regular = self._n_min - (int(math.floor(cfg.max_delay_s / dt_s)) + 3)
         self._cmd = np.zeros((self._n, axes))
         self._meas = np.zeros((self._n, axes))
         self._count = 0
@@ -315,7 +329,6 @@ class LatencyTracker:
         """Forget the samples (a gap in the command stream: the window must be contiguous); the
         accepted estimate is kept."""
         self._count = 0
-        self._next = self._n_min
 
     def push(self, cmd: tuple[float, ...], meas: tuple[float, ...]) -> DelayFit | None:
         """Add one tick; returns the fit when one was made this tick (accepted or not)."""
@@ -324,13 +337,15 @@ class LatencyTracker:
         self._meas[k] = meas
         self._count += 1
         cnt = self._count
-        if cnt < self._next:
+        regular = cnt >= self._n_min and (cnt - self._n_min) % self._every == 0
+        quick = (self.estimate_s is None and self._n_quick <= cnt < self._n_min
+                 and (cnt - self._n_quick) % self._every_search == 0)
+        if not (regular or quick):
             return None
         k0 = cnt % self._n
         order = np.r_[k0:self._n, 0:k0] if cnt >= self._n else np.arange(cnt)
         c, m = self._cmd[order], self._meas[order]
         if not (np.all(np.isfinite(c)) and np.all(np.isfinite(m))):
-            self._schedule(cnt)
             return None
         fit = fit_dead_time(c, m, self.dt_s, self.tau_s, self.cfg.max_delay_s, self.cfg.step_s,
                             self.cfg.band_tau_s)
@@ -339,15 +354,12 @@ class LatencyTracker:
         if self.accepts(fit):
             self.estimate_s = fit.delay_s
             self.accepted += 1
-        self._schedule(cnt)
         return fit
 
-    def _schedule(self, cnt: int) -> None:
-        """The next fit: ``search_update_s`` on while none has been accepted, ``update_s`` after."""
-        self._next = cnt + (self._every if self.estimate_s is not None else self._every_search)
-
     def accepts(self, fit: DelayFit) -> bool:
-        """Enough excitation, a good fit, a delay inside the search range and a plausible gain."""
+        """Enough excitation (a quick fit, over fewer samples than ``min_window_s`` gives:
+        ``quick_min_excitation_rad_s``), a good fit, a delay inside the search range and a plausible gain."""
         c = self.cfg
-        return (fit.excitation_rad_s >= c.min_excitation_rad_s and fit.r2 >= c.min_r2
+        exc = c.min_excitation_rad_s if fit.n >= self._m_regular else max(c.min_excitation_rad_s, c.quick_min_excitation_rad_s)
+        return (fit.excitation_rad_s >= exc and fit.r2 >= c.min_r2
                 and 0.0 <= fit.delay_s < c.max_delay_s and all(0.5 <= g <= 2.0 for g in fit.gain))

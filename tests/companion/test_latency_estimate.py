@@ -89,6 +89,8 @@ def test_latency_config_names_the_bad_key():
         LatencyConfig(window_s=0.0)
     with pytest.raises(ConfigError, match="latency.search_update_s"):
         LatencyConfig(search_update_s=0.0)
+    with pytest.raises(ConfigError, match="latency.quick_window_s"):
+        LatencyConfig(quick_window_s=1.5)
     with pytest.raises(ConfigError, match="latency.max_delay_s"):
         LatencyConfig(min_window_s=0.5, max_delay_s=0.3)
     with pytest.raises(ConfigError, match="latency.enabled"):
@@ -103,11 +105,15 @@ def test_tracker_fits_every_update_and_rejects_a_vehicle_at_rest():
     cfg = LatencyConfig()
     tr = LatencyTracker(cfg, DT, TAU)
     fits = [f for k in range(n) if (f := tr.push(tuple(cmd[k]), tuple(meas[k]))) is not None]
-    # the first fit once min_window_s of samples is in, then every update_s
+    # quick fits every search_update_s from quick_window_s on (rejected: this hover-like command has
+    # less than quick_min_excitation_rad_s), the first regular fit once min_window_s of samples is
+    # in, then every update_s
     first = int(round(cfg.min_window_s / DT))
     every = int(round(cfg.update_s / DT))
-    assert len(fits) == 1 + (n - first) // every
-    assert tr.accepted == len(fits) and tr.estimate_s == pytest.approx(0.042, abs=0.002)
+    quick = len(range(int(round(cfg.quick_window_s / DT)), first, int(round(cfg.search_update_s / DT))))
+    assert quick > 0 and all(f.excitation_rad_s < cfg.quick_min_excitation_rad_s for f in fits[:quick])
+    assert len(fits) == quick + 1 + (n - first) // every
+    assert tr.accepted == len(fits) - quick and tr.estimate_s == pytest.approx(0.042, abs=0.002)
     assert rate_delay_from_fit(tr.estimate_s, 0.022) == pytest.approx(0.020, abs=0.002)
     assert rate_delay_from_fit(0.01, 0.022) == 0.0
     # at rest: no excitation, no accepted fit, the estimate is kept
@@ -115,11 +121,25 @@ def test_tracker_fits_every_update_and_rejects_a_vehicle_at_rest():
     for _ in range(n):
         rest.push((0.0, 0.0), (rng.normal(0, 1e-3), rng.normal(0, 1e-3)))
     assert rest.accepted == 0 and rest.estimate_s is None
-    # until a fit is accepted it searches every search_update_s
-    assert rest.fits == 1 + (n - first) // int(round(cfg.search_update_s / DT))
+    assert rest.fits == quick + 1 + (n - first) // every
     # a gap restarts the window
     tr.reset()
     assert all(tr.push(tuple(cmd[k]), tuple(meas[k])) is None for k in range(first - 1))
+
+
+def test_an_oscillating_loop_is_caught_by_the_first_quick_fit():
+    # a loop oscillating under a delay far above the configured one (the lockstep hover at 40-60 ms
+    # round trip: 1.3-2.2 rad/s of rate command): accepted after quick_window_s, not min_window_s
+    rng = np.random.default_rng(5)
+    n = 200
+    cmd = 12.0 * np.column_stack([_command(rng, n), _command(rng, n)])
+    meas = np.column_stack([_rate_loop(cmd[:, i], 0.08, TAU) for i in range(2)]) + rng.normal(0.0, 0.01, (n, 2))
+    cfg = LatencyConfig()
+    tr = LatencyTracker(cfg, DT, TAU)
+    first = next(k + 1 for k in range(n) if tr.push(tuple(cmd[k]), tuple(meas[k])) is not None)
+    assert first == int(round(cfg.quick_window_s / DT))
+    assert tr.last_fit.excitation_rad_s >= cfg.quick_min_excitation_rad_s
+    assert tr.accepted == 1 and tr.estimate_s == pytest.approx(0.08, abs=0.003)
 
 
 def test_fit_is_the_least_squares_optimum_of_the_grid():
