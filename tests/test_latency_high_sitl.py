@@ -1,10 +1,11 @@
 """A landing with 40 ms companion -> PX4 and 20 ms PX4 -> companion latency (the default campaign
 envelope's corner, issue 17) meets the campaign's success bounds: the online delay fit sees the
 round trip in a quick fit (``latency.quick_window_s`` after OFFBOARD) of the hover that oscillates
-under the configured 10 ms, hands it to the delay lines and the predictor, and the landing flies with it. Lockstep SITL,
-nominal vehicle, 10° slope (the demo's), 2.5 m/s wind with 0.7 m/s gusts. Before the quick fits (first fit
-after 1 s) this landing aborted in the settle hover (pitch 15.1°, ``predicted touchdown error
-too large``), as 34 % of the default campaign's runs at 30-40 ms up and 10-20 ms down did."""
+under the configured 10 ms, hands it to the delay lines and the predictor, and the landing flies
+with it. Lockstep SITL, nominal vehicle, 10° slope (the demo's), 2.5 m/s wind with 0.7 m/s gusts.
+Without the quick fits (first fit after 1 s) this landing aborts in the settle hover (pitch 15.1°,
+"predicted touchdown error too large"), as 58 of the 130 runs at 30-40 ms up and 10-20 ms down of
+the 1000-run default campaign on main (before the go-around) did."""
 
 from __future__ import annotations
 
