@@ -88,12 +88,15 @@ per sample ``p = false_alarm_per_landing / N``. (f) fires on one sample: ``k = Q
 ``max(hard_impact_m_s2, max(0, mean) + k sigma)``. (e) needs two consecutive samples; for
 independent samples (white velocity noise: our SITL, rho ~0.04) that squares ``p``, for a smoothed
 EKF velocity (SIH: rho ~0.9) it does not: ``k`` solves the bivariate normal tail
-``P(r0 >= k sigma, r1 >= k sigma; rho) = p``, threshold ``max(impulse_dv_m_s, k sigma)``; above
-``min_sink_m_s`` (a stop from the slowest held sink would not show above the noise) (e) is off.
+``P(r0 >= k sigma, r1 >= k sigma; rho) = p``, threshold ``max(impulse_dv_m_s, k sigma)``. A stop shows the whole sink speed at contact, which lies in
+[``min_sink_m_s``, ``max_sink_m_s``] (planned or held): above ``max_sink_m_s`` no stop could show
+above the noise and (e) is off; between, (e) sees the faster stops and the slow path the others.
+(It was off above ``min_sink_m_s``: on our SITL's campaign, where gusts and 2x noise raise the impulse
+sigma to ~0.05 m/s, that turned (e) off in landings sinking at 0.25 m/s, cut 0.1-0.2 s late and
+slid 9-24 cm; campaign runs 1:30 and 1:40.)
 Measured (settle hover, 2.5 s): our lockstep SITL: acceleration sigma 0.07-0.13 m/s^2, impulse
 0.027-0.032 m/s with rho <= 0.15 -> 2.5 m/s^2 and 0.08-0.09 m/s (30 demo runs); PX4 SIH: 0.92-1.05
-m/s^2 and 0.026-0.033 m/s with rho 0.88-0.91 -> (f) at 3.6-4.1 m/s^2, (e) off (needs 0.10-0.12 m/s;
-0.099 m/s, just on, in 1 of 5 flights replayed).
+m/s^2 and 0.026-0.033 m/s with rho 0.88-0.91 -> (f) at 3.6-4.1 m/s^2, (e) at 0.10-0.12 m/s.
 With fewer than ``noise_min_samples`` of a cue the configured thresholds stand. Raising or
 disabling a fast path does not lengthen the worst-case delay below: that bound is the slow path's
 ((a)-(b)); it only gives up the fast cut (6-21 ms after contact on a stiff gear).
@@ -344,7 +347,7 @@ def fast_thresholds(cfg: TouchdownConfig, s: NoiseStats) -> FastThresholds:
         rho = min(0.99, max(0.0, s.imp_prod / s.imp_sq))
         ki = pair_k(cfg.false_alarm_per_landing / max(1.0, rate * band_s), rho)
         imp = max(imp, ki * si)
-        if imp > cfg.min_sink_m_s:
+        if imp > cfg.max_sink_m_s:
             imp = math.inf
     return FastThresholds(hard, imp, sa, mean, ka, si, rho, ki)
 

@@ -309,17 +309,26 @@ def test_quiet_hover_keeps_the_configured_fast_thresholds(seed):
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_sih_like_hover_raises_hard_impact_and_turns_the_impulse_path_off(seed):
+def test_sih_like_hover_raises_both_fast_thresholds(seed):
     # PX4 SIH (measured in the settle hover: IMU ~1 m/s^2, impulse ~0.03 m/s with rho ~0.9)
     f = td.fast_thresholds(CFG, _hover_noise(seed, 1.0, 0.03, 0.9))
     assert f.k_acc == pytest.approx(3.89, abs=0.01)
     assert f.hard_impact_m_s2 == pytest.approx(f.k_acc * f.acc_sigma_m_s2 + max(0.0, f.acc_mean_m_s2), rel=1e-9)
     assert 3.3 < f.hard_impact_m_s2 < 4.6
     assert f.imp_rho == pytest.approx(0.9, abs=0.05)
-    assert f.k_imp * f.imp_sigma_m_s > CFG.min_sink_m_s and f.impulse_dv_m_s == math.inf
-    # the diag carries every figure, inf for a path that is off
+    # correlated samples: the pair check is nearly a one-sample check, k ~ 3.5-4 -> 0.10-0.12 m/s,
+    # above the configured 0.08 and below the fastest held sink (a stop at 0.3 m/s still shows)
+    assert f.impulse_dv_m_s == pytest.approx(f.k_imp * f.imp_sigma_m_s, rel=1e-9)
+    assert CFG.impulse_dv_m_s < f.impulse_dv_m_s < CFG.max_sink_m_s
     d = f.diag()
-    assert d["td_impulse_dv_m_s"] == math.inf and d["td_noise_impulse_rho"] == f.imp_rho
+    assert d["td_impulse_dv_m_s"] == f.impulse_dv_m_s and d["td_noise_impulse_rho"] == f.imp_rho
+
+
+def test_impulse_path_is_off_when_no_stop_could_show_above_the_noise():
+    # impulse noise so large that k sigma exceeds the fastest held sink: (e) is off (inf in the diag)
+    f = td.fast_thresholds(CFG, _hover_noise(0, 1.0, 0.12, 0.9))
+    assert f.k_imp * f.imp_sigma_m_s > CFG.max_sink_m_s and f.impulse_dv_m_s == math.inf
+    assert f.diag()["td_impulse_dv_m_s"] == math.inf
 
 
 def test_fast_thresholds_need_enough_hover_samples():
