@@ -390,3 +390,71 @@ def test_csv_cells_of_numpy_floats_are_plain_reprs():
     assert _cell(np.float64(51.7272366555578)) == "51.7272366555578"
     assert float(_cell(np.float64(0.1) + 0.2)) == 0.1 + 0.2
     assert _cell(np.float64("nan")) == "nan"
+
+
+def _free_port() -> int:
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow   # a Dask cluster from its own CLI: `dask scheduler` + `dask worker` processes
+def test_campaign_on_a_dask_cluster_started_from_its_cli(tmp_path, capsys):
+    """``--scheduler`` on a cluster a user starts with Dask's own commands, as on a lab cluster: the
+    same rows as the same campaign on the built-in LocalCluster of worker processes (seeded, bit for
+    bit; both run under a Nanny, which pins BLAS to one thread: threads of this process need not give
+    the same last bits)."""
+    pytest.importorskip("distributed")
+    import os
+    import shutil
+    import subprocess
+    import sys
+    import time
+
+    from harness.campaign import main_campaign
+
+    dask_cli = shutil.which("dask", path=os.path.dirname(sys.executable)) or shutil.which("dask")
+    assert dask_cli, "the `dask` command comes with dask[distributed] (a project dependency)"
+    port = _free_port()
+    addr = f"tcp://127.0.0.1:{port}"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+    procs = [subprocess.Popen([dask_cli, "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                               "--no-dashboard"], cwd=tmp_path, env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        time.sleep(1.0)
+        procs.append(subprocess.Popen([dask_cli, "worker", addr, "--nworkers", "2", "--nthreads", "1",
+                                       "--no-dashboard", "--name", "cli-worker"], cwd=tmp_path, env=env,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        import distributed
+        with distributed.Client(addr, timeout="30s") as client:
+            client.wait_for_workers(2, timeout=60)
+        out = tmp_path / "remote"
+        rc = main_campaign(["--runs", "2", "--seed", "5", "--out", str(out), "--scheduler", addr,
+                            "--json", "--no-progress", "--no-plots"])
+        assert rc == 0
+        remote = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    assert remote["runs"] == 2 and remote["workers"] == 2
+    local = tmp_path / "local"
+    assert main_campaign(["--runs", "2", "--seed", "5", "--out", str(local), "--workers", "1",
+                          "--json", "--no-progress", "--no-plots"]) == 0
+    capsys.readouterr()
+    with open(out / "runs.csv") as fh:
+        rows_r = {r["index"]: r for r in csv.DictReader(fh)}
+    with open(local / "runs.csv") as fh:
+        rows_l = {r["index"]: r for r in csv.DictReader(fh)}
+    assert sorted(rows_r) == sorted(rows_l) == ["0", "1"]
+    for i in rows_r:
+        assert rows_r[i]["worker"].startswith("tcp://127.0.0.1:") and rows_r[i]["status"] == "completed"
+        shared = [k for k in rows_r[i] if k not in NONDETERMINISTIC]
+        assert "touchdown_attitude_error_rad" in shared and "success" in shared
+        assert [k for k in shared if rows_r[i][k] != rows_l[i][k]] == []
