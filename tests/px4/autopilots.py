@@ -182,25 +182,24 @@ def start_px4(build: Px4Build, base: Path, params: dict[str, float]) -> px4sitl.
     """A fresh PX4 instance with ``params`` whose HEARTBEAT was seen (skipped without a build)."""
     if build.dir is None or build.root is None:
         pytest.skip(build.why)
-    px4 = px4sitl.Px4(build.dir, build.root, px4sitl.free_instance(), base, params=dict(params))
-    px4.start()
-    try:
-        px4.gcs().wait_ready(30.0)
-    except TimeoutError:
-        px4.stop()
-        raise AssertionError("PX4 did not come up:\n" + px4.output()[-3000:]) from None
-    return px4
+    return started(px4sitl.Px4(build.dir, build.root, px4sitl.free_instance(), base, params=dict(params)),
+                   "PX4")
 
 
 def start_sitl(base: Path, params: dict[str, float]) -> SitlAutopilot:
     """Our SITL on a free instance with ``params``, HEARTBEAT seen."""
-    ap = SitlAutopilot(px4sitl.free_instance(), base, params=dict(params))
+    return started(SitlAutopilot(px4sitl.free_instance(), base, params=dict(params)), "our SITL")
+
+
+def started(ap: Any, what: str) -> Any:
+    """Start ``ap`` (PX4 or our SITL) and wait for its HEARTBEAT; stopped again, with its output in
+    the failure, when it does not come up within 30 s."""
     ap.start()
     try:
         ap.gcs().wait_ready(30.0)
     except TimeoutError:
         ap.stop()
-        raise AssertionError("our SITL did not come up:\n" + ap.output()[-3000:]) from None
+        raise AssertionError(f"{what} did not come up:\n" + ap.output()[-3000:]) from None
     return ap
 
 

@@ -133,11 +133,10 @@ def test_default_config_on_our_sitl_sih_vehicle_cuts_after_the_feet_touch(tmp_pa
     """What SIH (a point) cannot check: the same default-config takeover on SIH's airframe with a
     real gear whose feet touch 4 cm before the configured gear would. Our SITL's plant times the
     first foot's contact exactly and measures the speed along the ground normal there."""
-    ap = SihQuadxSitl(px4sitl.free_instance(), tmp_path, params=dict(BASE_PARAMS))
-    ap.start()
+    ap = autopilots.started(SihQuadxSitl(px4sitl.free_instance(), tmp_path, params=dict(BASE_PARAMS)),
+                            "our SITL (sih_quadx)")
     try:
         gcs = ap.gcs()
-        gcs.wait_ready(30.0)
         gcs.take_off_to_hover(1.5)
         log = tmp_path / "fly.mcap"
         comp = Companion(ap, "--takeover", "--slope-roll-deg", "0", log=log, config=None)
